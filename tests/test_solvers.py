@@ -24,7 +24,7 @@ import qpsolvers
 import scipy.linalg as sla
 import scipy.sparse as sp
 
-from perfect_control import PerfectControl, paper_example
+from perfect_control import MPC, PerfectControl, paper_example
 from perfect_control.errors import InfeasibleError, InvalidParameterError, InvalidTypeError, SolverError
 from perfect_control.mpc_problem import condensed_qp, mpc_bounds, mpc_weights
 from perfect_control.prediction import PredictionModel
@@ -34,6 +34,7 @@ from perfect_control.solvers import (
     DUAL_TOLERANCE,
     EXPECTED_ACCURACY,
     OSQP_DEFAULTS,
+    OSQP_FIRST_PASS,
     PRIMAL_TOLERANCE,
     available_solvers,
     base,
@@ -348,14 +349,15 @@ def test_silenced_swallows_c_and_python_output(capfd):
 class _Fixed(CheckedSolver):
     """An adapter whose 'solver' returns a given point, duals and status: the checks on their own."""
 
-    def __init__(self, problem: QPProblem, z, y=None, ok: bool = True, status: str = "solved") -> None:
+    def __init__(self, problem: QPProblem, z, y=None, ok: bool = True, status: str = "solved", dual_residual=None):
         super().__init__("fixed", problem, PRIMAL_TOLERANCE["default"].value, False)
         self.answer = np.asarray(z, dtype=float), None if y is None else np.asarray(y, dtype=float), ok, status
+        self.dual_residual = dual_residual  # the solver's own ||Pz + q + A'y||_inf, as OSQP reports it
 
     def solve(self, q=None, l=None, u=None):
         self._take_vectors(q, l, u)
         z, y, ok, status = self.answer
-        return self._finish(z, y, status=status, ok=ok, iterations=3, solve_time=0.0)
+        return self._finish(z, y, status=status, ok=ok, iterations=3, solve_time=0.0, dual_residual=self.dual_residual)
 
 
 #: Eigenvectors of the ill-conditioned 2 x 2 QP below: weak (curvature 1e-3) and stiff (1e3).
@@ -400,6 +402,28 @@ def test_a_residual_along_a_stiff_direction_is_measured_against_the_kkt_point_no
     assert sol.record.success and np.array_equal(sol.z, z)  # the solver's own answer is returned, unaltered
     # the distance to the KKT point, |z - z*|_inf = 1e-10 x 0.8 (to the rounding of a condition-1e6 solve)
     assert sol.record.error_estimate == pytest.approx(1e-10 * np.abs(_V[:, 1]).max(), rel=0.05)
+
+
+def test_a_stationary_point_with_a_wrong_signed_multiplier_is_refused_even_with_a_zero_residual():
+    """A polish on a wrongly guessed active set gives a point whose stationarity residual is at rounding
+    level (OSQP reports it as such) but whose multiplier points at the wrong side: here z = 2 held at its
+    upper bound by y = -1 for min 1/2 (z - 1)^2, whose minimiser z* = 1 is interior. The complementarity
+    term of the estimate (drop the multiplier: |y| ||a|| / mu = 1) refuses it; the residual alone would not
+    (before the term was added to the per-step path, this point was accepted)."""
+    problem = QPProblem(
+        sp.csc_matrix([[1.0]]), np.array([-1.0]), sp.csc_matrix([[1.0]]), np.array([-5.0]), np.array([2.0])
+    )
+    z, y = np.array([2.0]), np.array([-1.0])
+    assert problem.P @ z + problem.q + problem.A.T @ y == pytest.approx(0.0)  # stationary, feasible
+    with pytest.raises(SolverError, match="inaccurate") as info:
+        _Fixed(problem, z, y, dual_residual=0.0).solve()
+    record = info.value.record
+    # the bound (1) exceeded the tolerance, so the error was measured: the KKT point of the corrected
+    # active set is z* = 1, at distance 1, the true error
+    assert record.error_estimate == pytest.approx(1.0)
+    assert record.rejection.startswith("distance 1 to the KKT point"), record.rejection
+    right = _Fixed(problem, [1.0], [0.0], dual_residual=0.0).solve()  # the minimiser, no multiplier
+    assert right.record.success and right.record.error_estimate == 0.0
 
 
 def test_a_failed_solve_names_every_failed_check_with_its_numbers():
@@ -488,6 +512,57 @@ def test_osqp_solved_but_inaccurate_on_an_ill_conditioned_mpc_is_refined_to_the_
     assert np.abs(sol.z - exact.z).max() <= TOL["refined"]
     assert sol.record.success and "refined on its active set" in sol.record.status
     assert sol.record.error_estimate <= DUAL_TOLERANCE["default"].value
+
+
+def test_osqp_runs_a_first_pass_unless_the_caller_chose_the_accuracy():
+    problem = _generic_qp()
+    assert make_solver("osqp", problem).first_pass == OSQP_FIRST_PASS
+    assert OSQP_FIRST_PASS["eps_abs"] > OSQP_DEFAULTS["eps_abs"]  # a first pass is a cheaper one
+    for options in ({"first_pass": False}, {"eps_abs": 1e-6}, {"eps_rel": 1e-8}):
+        assert make_solver("osqp", problem, options).first_pass is None, options
+    partial = make_solver("osqp", problem, {"check_termination": 10})  # the caller's value holds in both passes
+    assert "check_termination" not in partial.first_pass and partial.settings["check_termination"] == 10
+    with pytest.raises(InvalidParameterError, match="first_pass"):
+        make_solver("osqp", problem, {"first_pass": "yes"})
+
+
+def test_a_refused_first_pass_is_solved_again_at_the_accurate_settings():
+    """On the ill-conditioned MPC QP (curvature 2e-3) ADMM stopped at eps 1e-4 leaves a point the checks
+    refuse; the adapter solves again, warm started, at the accurate settings, and says so. The answer
+    matches DAQP's exact one as closely as a single accurate pass does."""
+    qp, vectors = _ill_conditioned_mpc()
+    q, l, u = vectors()
+    problem = QPProblem(qp.problem.P, q, qp.problem.A, l, u)
+    exact = make_solver("qpsolvers:daqp", problem).solve()
+    two = make_solver("osqp", problem).solve()
+    one = make_solver("osqp", problem, {"first_pass": False}).solve()
+    assert "at the accurate settings, the first pass being refused" in two.record.status, two.record.status
+    assert "first pass" not in one.record.status
+    for sol in (two, one):
+        assert sol.record.success and np.abs(sol.z - exact.z).max() <= TOL["refined"]
+
+
+def test_the_first_pass_cuts_the_iterations_of_example_c_mpc_with_the_same_inputs():
+    """The reason for the first pass, as a count (not a timing): example C's MPC (N = 20, R = 1e-3,
+    |u| <= 0.05) over a disturbed closed loop needs far fewer OSQP iterations, and every input agrees
+    with the one-pass controller (both are checked against the same tolerance)."""
+    plant, x0 = paper_example("C")
+    rng = np.random.default_rng(4)
+    kwargs = dict(Q=1.0, R=1e-3, R_delta=0.0, u_min=-0.05, u_max=0.05, formulation="sparse")
+    two, one = MPC(plant, 20, **kwargs), MPC(plant, 20, solver_options={"first_pass": False}, **kwargs)
+    counts = {"two": 0, "one": 0}
+    x, u_hist = np.array(x0, dtype=float), np.zeros((plant.delay - 1, plant.nu))
+    at_bound = 0
+    for _ in range(30):
+        u2, u1 = two.control(x, u_hist), one.control(x, u_hist)
+        counts["two"] += two.last_record.iterations
+        counts["one"] += one.last_record.iterations
+        assert np.abs(u2 - u1).max() <= TOL["mpc_agreement"]
+        at_bound += bool(np.any(np.abs(u1) >= 0.05 * (1 - 1e-9)))
+        x = plant.A @ x + plant.B @ u_hist[-1] + 6.0 * rng.standard_normal(plant.n)
+        u_hist = np.vstack([u1[None, :], u_hist[:-1]])
+    assert at_bound >= 5  # the bounds are active in a good share of the steps
+    assert counts["two"] < 0.6 * counts["one"], counts  # seen: 38 against 182 per step
 
 
 def test_the_public_osqp_path_gives_the_same_answers_and_records(monkeypatch):

@@ -45,7 +45,7 @@ from .base import (
     Tolerance,
 )
 from .casadi_solver import CasadiSolver, casadi_plugins
-from .osqp_solver import OSQP_DEFAULTS, OSQPSolver
+from .osqp_solver import OSQP_DEFAULTS, OSQP_FIRST_PASS, OSQPSolver
 from .qpsolvers_solver import QpsolversSolver
 
 __all__ = [
@@ -58,6 +58,7 @@ __all__ = [
     "DUAL_TOLERANCE",
     "EXPECTED_ACCURACY",
     "OSQP_DEFAULTS",
+    "OSQP_FIRST_PASS",
     "QPProblem",
     "QPSolution",
     "QPSolver",

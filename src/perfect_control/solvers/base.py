@@ -536,19 +536,39 @@ class CheckedSolver(QPSolver):
         comp = max(float(np.abs(upper).max(initial=0.0)), float(np.abs(lower).max(initial=0.0)))
         return stationarity, stat_scale, comp, max(1.0, float(np.abs(y).max(initial=0.0)))
 
-    def _error_terms(self, z: np.ndarray, y: np.ndarray, mu: float) -> tuple[float, float, float]:
-        """``(||r||_inf, ||r||_2, complementarity term)`` of the error estimate (see the class docstring)."""
-        y = np.array(y, dtype=np.float64)
-        y[((y > 0) & ~np.isfinite(self._u)) | ((y < 0) & ~np.isfinite(self._l))] = 0.0
+    def _complementarity(self, z: np.ndarray, y: np.ndarray, mu: float) -> float:
+        """The complementarity term ``max_i min(|y_i| ||a_i|| / mu, g_i, sqrt(|y_i| g_i / mu))`` of the estimate.
+
+        ``g_i >= 0`` is the distance of ``(Az)_i`` to the side ``y_i`` points
+        at (``inf`` for an absent side, so that such a multiplier costs its
+        whole weight ``|y_i| ||a_i|| / mu``). A multiplier of the wrong sign
+        — seen from a polish on a wrongly guessed active set, whose
+        stationarity residual is at rounding level — is counted here. Zero
+        when every row is an equality (``l is u``: any sign is right there).
+        """
+        y = np.asarray(y, dtype=np.float64)
+        if self._l is self._u or not y.size:
+            return 0.0
         Az = self._A @ z
-        r = self._P @ z + self._q + self._A.T @ y
         with np.errstate(invalid="ignore"):
             gap = np.where(y > 0, self._u - Az, np.where(y < 0, Az - self._l, 0.0))
-        gap = np.maximum(gap, 0.0)
+        gap = np.maximum(gap, 0.0)  # nan (inf - inf) stays nan and fails the test
         ay = np.abs(y)
         # per row the cheapest way to complementarity: drop y_i, move onto the side, or the degenerate bound
-        comp = np.minimum(np.minimum(ay * self._row_norms / mu, gap), np.sqrt(ay * gap / mu)) if gap.size else gap
-        return float(np.abs(r).max(initial=0.0)), float(np.linalg.norm(r)), float(comp.max(initial=0.0))
+        with np.errstate(invalid="ignore"):
+            comp = np.minimum(np.minimum(ay * self._row_norms / mu, gap), np.sqrt(ay * gap / mu))
+        return float(comp.max())
+
+    def _error_terms(self, z: np.ndarray, y: np.ndarray, mu: float) -> tuple[float, float, float]:
+        """``(||r||_inf, ||r||_2, complementarity term)`` of the error estimate (see the class docstring).
+
+        A multiplier on an absent side is dropped first, which moves its weight into the residual ``r``.
+        """
+        y = np.array(y, dtype=np.float64)
+        y[((y > 0) & ~np.isfinite(self._u)) | ((y < 0) & ~np.isfinite(self._l))] = 0.0
+        r = self._P @ z + self._q + self._A.T @ y
+        comp = self._complementarity(z, y, mu)
+        return float(np.abs(r).max(initial=0.0)), float(np.linalg.norm(r)), comp
 
     def _assess(
         self,
@@ -558,6 +578,7 @@ class CheckedSolver(QPSolver):
         ok: bool,
         dual_residual: float | None = None,
         violation: float | None = None,
+        refine: bool = True,
     ) -> _Assessment:
         """Run the checks of the class docstring on ``(z, dual)``; the solver's own figures when trusted.
 
@@ -565,7 +586,9 @@ class CheckedSolver(QPSolver):
         constraint violation and of ``||Pz + q + A'y||_inf`` (OSQP's unscaled
         ``prim_res`` and ``dual_res``); otherwise they are computed here.
         The dual checks run only when the solver reports success and the
-        point is feasible.
+        point is feasible. ``refine=False`` lets the bound decide without
+        measuring the actual error (no factorisation: for a first pass that a
+        more accurate solve will follow if it is refused).
         """
         failures: list[str] = []
         viol = primal_violation(self._A, z, self._l, self._u) if violation is None else float(violation)
@@ -592,6 +615,9 @@ class CheckedSolver(QPSolver):
             comp, tried = 0.0, False
             if dual_residual is not None:
                 estimate = math.sqrt(max(z.size, 1)) * stationarity / mu
+                if estimate <= dtol and dual is not None:
+                    comp = self._complementarity(z, dual, mu)
+                    estimate += comp
                 if estimate <= dtol:  # within the tolerance whatever ||z||: the per-step fast path
                     return _Assessment(viol, stationarity, estimate, ())
             limit = dtol * max(1.0, float(np.abs(z).max(initial=0.0)))
@@ -599,7 +625,7 @@ class CheckedSolver(QPSolver):
                 y = np.asarray(dual, dtype=np.float64)
                 stationarity, r2, comp = self._error_terms(z, y, mu)
                 estimate = r2 / mu + comp
-                if not estimate <= limit:  # the bound is for the worst direction: measure the actual error
+                if not estimate <= limit and refine:  # the bound is for the worst direction: measure the error
                     tried = True
                     point = self._refine_on_active_set(z, y)
                     if point is not None:

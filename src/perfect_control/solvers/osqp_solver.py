@@ -6,7 +6,24 @@ wraps (``update_data_vec``, ``solve``, ``info``, ``solution``) — what
 if a future binding lays itself out differently (both paths give the same
 answers and records; the tests force the public one).
 
-Default settings (:data:`OSQP_DEFAULTS`) and why:
+Two passes
+    Every solve first runs ADMM at loose tolerances (:data:`OSQP_FIRST_PASS`:
+    ``eps_abs = eps_rel = 1e-4``, termination checked every 5 iterations) and
+    polishes. When polishing finds the active set the point is exact to
+    rounding, however early ADMM stopped; whether it did is decided by the
+    checks of :class:`~perfect_control.solvers.base.CheckedSolver` (primal
+    violation, stationarity *and* complementarity, judged against the
+    curvature), not by OSQP's status. A refused first-pass answer is solved
+    again, warm started from where ADMM stopped, at the accurate settings
+    (:data:`OSQP_DEFAULTS`), with the recovery steps below; the record's
+    status then ends with ``"at the accurate settings, the first pass being
+    refused (<the failed check>)"``, and its iterations and time count both
+    passes. On example C's MPC (N = 20, a disturbed closed loop) the first
+    pass takes 38 iterations per step instead of 182, with the same inputs to
+    1e-14. Options that set ``eps_abs`` or ``eps_rel`` (the caller chose the
+    accuracy), or ``"first_pass": False``, run one pass.
+
+Accurate settings (:data:`OSQP_DEFAULTS`) and why:
 
 - ``eps_abs = eps_rel = 1e-10``: OSQP's defaults (1e-3) are an ADMM stopping
   rule, not an accuracy; on weakly curved problems (a Tikhonov or MPC input
@@ -18,6 +35,8 @@ Default settings (:data:`OSQP_DEFAULTS`) and why:
   bias of its ``delta`` regularisation.
 - ``max_iter = 100_000``: tight tolerances need more iterations on badly
   scaled problems; the small problems here stop after a few dozen.
+- ``check_termination = 25``: OSQP's own default, stated so that the
+  accurate pass restores it after the first pass's 5.
 - ``eps_prim_inf = eps_dual_inf = 1e-10``: infeasibility certificates at
   OSQP's defaults (1e-4) fire falsely on weakly curved problems ("dual
   infeasible" for Tikhonov with eps = 1e-8).
@@ -62,6 +81,7 @@ the residuals are computed from the data).
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -69,9 +89,9 @@ import osqp
 import scipy.sparse as sp
 
 from ..errors import InvalidParameterError, SolverError
-from .base import CheckedSolver, QPProblem, QPSolution, primal_violation, silenced
+from .base import CheckedSolver, QPProblem, QPSolution, _Assessment, primal_violation, silenced
 
-__all__ = ["OSQP_DEFAULTS", "OSQPSolver"]
+__all__ = ["OSQP_DEFAULTS", "OSQP_FIRST_PASS", "OSQPSolver"]
 
 #: The settings every OSQP solve uses unless overridden (see the module docstring).
 OSQP_DEFAULTS: dict[str, Any] = {
@@ -82,9 +102,16 @@ OSQP_DEFAULTS: dict[str, Any] = {
     "polishing": True,
     "polish_refine_iter": 10,
     "max_iter": 100_000,
+    "check_termination": 25,
     "warm_starting": True,
     "verbose": False,
 }
+
+#: What the first pass of every solve overrides in :data:`OSQP_DEFAULTS` (see the module docstring): ADMM
+#: stops early and polishing, verified by the checks, supplies the accuracy; ``check_termination = 5``
+#: (OSQP: 25) so that it stops soon after reaching that (measured on example C's MPC, N = 20: 38
+#: iterations per step instead of 182 at the accurate settings, the same inputs to 1e-14).
+OSQP_FIRST_PASS: dict[str, Any] = {"eps_abs": 1e-4, "eps_rel": 1e-4, "check_termination": 5}
 
 _SOLVED = osqp.SolverStatus.OSQP_SOLVED
 _PRIMAL_INFEASIBLE = (osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE, osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE)
@@ -102,6 +129,22 @@ _INFTY = float(osqp.constant("OSQP_INFTY"))
 _REFINE_MAX_VARIABLES = 2000
 
 
+@dataclass(frozen=True)
+class _Pass:
+    """One OSQP run, checked: the point, what happened, and the verdict of the checks."""
+
+    x: np.ndarray
+    y: np.ndarray
+    status: str
+    solved: bool
+    infeasible: bool
+    iterations: int
+    objective: float | None
+    assessment: _Assessment
+    elapsed: float
+    raw: dict
+
+
 class OSQPSolver(CheckedSolver):
     """A QP solved by OSQP, set up once; :meth:`solve` updates only vectors.
 
@@ -110,12 +153,19 @@ class OSQPSolver(CheckedSolver):
     problem:
         The QP; ``P`` is passed as its upper triangle, as OSQP reads it.
     options:
-        OSQP settings overriding :data:`OSQP_DEFAULTS` (e.g. ``{"eps_abs": 1e-6}``).
+        OSQP settings overriding :data:`OSQP_DEFAULTS` (e.g. ``{"eps_abs": 1e-6}``,
+        which also turns the first pass off), and the adapter's own
+        ``"first_pass"`` (bool, default ``True``; see the module docstring).
     primal_tolerance, dual_tolerance:
         Accepted constraint violation and implied error, see
         :class:`~perfect_control.solvers.base.CheckedSolver`.
     verbose:
         Let OSQP print its log.
+
+    Attributes
+    ----------
+    settings: the accurate settings (:data:`OSQP_DEFAULTS` and the options).
+    first_pass: what the first pass of each solve overrides in them, ``None`` without one.
     """
 
     def __init__(
@@ -129,8 +179,22 @@ class OSQPSolver(CheckedSolver):
         name: str = "osqp",
     ) -> None:
         super().__init__(name, problem, primal_tolerance, verbose, dual_tolerance)
-        settings = {**OSQP_DEFAULTS, **(options or {}), "verbose": bool(verbose)}
+        options = dict(options or {})
+        first_pass = options.pop("first_pass", True)
+        if not isinstance(first_pass, bool):
+            raise InvalidParameterError(
+                f"the option 'first_pass' must be True or False, got {first_pass!r}. False runs one pass "
+                "at the accurate settings."
+            )
+        settings = {**OSQP_DEFAULTS, **options, "verbose": bool(verbose)}
         self.settings = settings
+        chose_accuracy = "eps_abs" in options or "eps_rel" in options
+        self.first_pass = (
+            {k: v for k, v in OSQP_FIRST_PASS.items() if k not in options}
+            if first_pass and not chose_accuracy
+            else None
+        )
+        self._accurate = {k: settings[k] for k in self.first_pass or ()}
         self._own_residual = not settings.get("scaled_termination", False)
         self._osqp = osqp.OSQP()
         self._quiet = silenced(not verbose, fds=())  # OSQP's Python build prints through sys.stdout
@@ -142,7 +206,7 @@ class OSQPSolver(CheckedSolver):
                     sp.csc_matrix(problem.A),
                     self._l,
                     self._u,
-                    **settings,
+                    **{**settings, **(self.first_pass or {})},
                 )
         except ValueError as exc:  # unknown setting names
             raise InvalidParameterError(f"OSQP refused the options {options!r}: {exc}") from None
@@ -161,7 +225,10 @@ class OSQPSolver(CheckedSolver):
             self._seed_curvature(w)
 
     def solve(self, q=None, l=None, u=None) -> QPSolution:
-        """Update the given vectors (OSQP ``update``), solve warm started from the last answer."""
+        """Update the given vectors (OSQP ``update``), solve warm started from the last answer.
+
+        First at the first-pass settings; if the checks refuse that answer, again at the accurate ones.
+        """
         self._take_vectors(q, l, u)
         if q is not None or l is not None or u is not None:
             ext = self._ext
@@ -173,7 +240,26 @@ class OSQPSolver(CheckedSolver):
                     l=None if l is None else np.maximum(l, -_INFTY),
                     u=None if u is None else np.minimum(u, _INFTY),
                 )
-        return self._accept(*self._run())
+        first = self.first_pass
+        if first is None:
+            return self._hand_over(self._checked(*self._run(), final=True))
+        trial = self._checked(*self._run(), final=False)
+        if (trial.solved and trial.assessment.accepted) or trial.infeasible:  # a certificate is one at any eps
+            return self._hand_over(trial)
+        self._osqp.update_settings(**self._accurate)
+        try:  # warm started from where the first pass stopped
+            final = self._checked(*self._run(), final=True)
+        finally:
+            self._osqp.update_settings(**first)
+        why = trial.assessment.failures[0] if trial.assessment.failures else f"status {trial.status!r}"
+        return self._hand_over(
+            replace(
+                final,
+                status=f"{final.status}; at the accurate settings, the first pass being refused ({why})",
+                iterations=trial.iterations + final.iterations,
+                elapsed=trial.elapsed + final.elapsed,
+            )
+        )
 
     def _run(self) -> tuple[np.ndarray, np.ndarray, Any, float]:
         """One OSQP solve from its current state: ``(x, y, info, seconds)``."""
@@ -194,8 +280,8 @@ class OSQPSolver(CheckedSolver):
         """OSQP's ``(dual_res, prim_res)`` when they are the unscaled residuals of the checks, else ``None``."""
         return (info.dual_res, info.prim_res) if self._own_residual else (None, None)
 
-    def _accept(self, x: np.ndarray, y: np.ndarray, info, elapsed: float) -> QPSolution:
-        """Read OSQP's info, finish an unpolished optimum, check, recover a refused answer, hand over."""
+    def _checked(self, x: np.ndarray, y: np.ndarray, info, elapsed: float, *, final: bool) -> _Pass:
+        """Read OSQP's info, finish an unpolished optimum, check; on the final pass, recover a refused answer."""
         status_val, polish = info.status_val, info.status_polish
         solved = status_val == _SOLVED
         status = info.status + _POLISH_TEXT.get(polish, "") if solved else info.status
@@ -211,26 +297,33 @@ class OSQPSolver(CheckedSolver):
                 x, status = refined, status[:-1] + ", refined by a Newton step)"
                 objective = dual_res = violation = None  # recomputed from the data for the refined point
         t0 = time.perf_counter()
-        assessment = self._assess(x, y, ok=solved, dual_residual=dual_res, violation=violation)
+        assessment = self._assess(x, y, ok=solved, dual_residual=dual_res, violation=violation, refine=final)
         found = self._adopt(assessment.kkt_point)  # the checks measured x against it: take the exact point
         if found is not None:
             x, y, what, assessment = found
             status, objective = f"{status}; {what}", None
-        elif solved and not assessment.accepted:
+        elif final and solved and not assessment.accepted:
             x, y, status, iterations, assessment = self._recover(x, y, status, iterations, assessment)
             objective = None
         elapsed += time.perf_counter() - t0
+        raw = {"status_val": status_val, "status_polish": polish}
+        return _Pass(
+            x, y, status, solved, status_val in _PRIMAL_INFEASIBLE, iterations, objective, assessment, elapsed, raw
+        )
+
+    def _hand_over(self, p: _Pass) -> QPSolution:
+        """The record of a pass, raised as an error or returned (see :meth:`CheckedSolver._finish`)."""
         return self._finish(
-            x,
-            y,
-            status=status,
-            ok=solved,
-            iterations=iterations,
-            solve_time=elapsed,
-            objective=objective,
-            infeasible=status_val in _PRIMAL_INFEASIBLE,
-            raw={"status_val": status_val, "status_polish": polish},
-            assessment=assessment,
+            p.x,
+            p.y,
+            status=p.status,
+            ok=p.solved,
+            iterations=p.iterations,
+            solve_time=p.elapsed,
+            objective=p.objective,
+            infeasible=p.infeasible,
+            raw=p.raw,
+            assessment=p.assessment,
         )
 
     def _recover(self, x, y, status: str, iterations: int, assessment):
