@@ -36,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from ._frozen import fast_init
 from ._validation import as_positive_int, as_real_array
 from .errors import DimensionError, InfeasibleError, InvalidParameterError, NonFiniteError, SolverError
 from .inverses import numerical_rank
@@ -69,7 +70,8 @@ RELAX_RELATIVE = 1e-6
 RELAX_ABSOLUTE = 1e-9
 
 
-@dataclass(frozen=True, eq=False)
+@fast_init
+@dataclass(frozen=True, eq=False, init=False)
 class MPCPlan:
     """One MPC solve: the planned inputs, the predicted outputs and the solver's record.
 

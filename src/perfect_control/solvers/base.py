@@ -43,6 +43,7 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from .._frozen import fast_init
 from ..errors import InfeasibleError, InvalidParameterError, SolverError
 
 __all__ = [
@@ -86,7 +87,8 @@ class QPProblem:
         return self.A.shape[0]
 
 
-@dataclass(frozen=True)
+@fast_init
+@dataclass(frozen=True, init=False)
 class SolveRecord:
     """What a solver said about one solve (qpsolvers' ``Solution`` spirit).
 
@@ -123,7 +125,8 @@ class SolveRecord:
     rejection: str = ""
 
 
-@dataclass(frozen=True)
+@fast_init
+@dataclass(frozen=True, init=False)
 class QPSolution:
     """A primal solution ``z``, the duals of ``l <= A z <= u`` when known, and the record."""
 
@@ -365,7 +368,8 @@ class silenced:
                 self._saved = []
 
 
-@dataclass(frozen=True)
+@fast_init
+@dataclass(frozen=True, init=False)
 class _Assessment:
     """The checks of one answer (see :meth:`CheckedSolver._assess`); ``failures`` names each failed one.
 

@@ -88,6 +88,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
+from .._frozen import fast_init
 from ..errors import InvalidParameterError, SolverError
 from .base import CheckedSolver, QPProblem, QPSolution, _Assessment, primal_violation, silenced
 
@@ -110,8 +111,10 @@ OSQP_DEFAULTS: dict[str, Any] = {
 #: What the first pass of every solve overrides in :data:`OSQP_DEFAULTS` (see the module docstring): ADMM
 #: stops early and polishing, verified by the checks, supplies the accuracy; ``check_termination = 5``
 #: (OSQP: 25) so that it stops soon after reaching that (measured on example C's MPC, N = 20: 38
-#: iterations per step instead of 182 at the accurate settings, the same inputs to 1e-14).
-OSQP_FIRST_PASS: dict[str, Any] = {"eps_abs": 1e-4, "eps_rel": 1e-4, "check_termination": 5}
+#: iterations per step instead of 182 at the accurate settings, the same inputs to 1e-14); three
+#: refinement steps of the polish (OSQP's own default) instead of ten: the checks, not the count,
+#: decide whether the point is accurate (seen: the same inputs to 1e-14, a quarter of the polish time).
+OSQP_FIRST_PASS: dict[str, Any] = {"eps_abs": 1e-4, "eps_rel": 1e-4, "check_termination": 5, "polish_refine_iter": 3}
 
 _SOLVED = osqp.SolverStatus.OSQP_SOLVED
 _PRIMAL_INFEASIBLE = (osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE, osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE)
@@ -129,7 +132,8 @@ _INFTY = float(osqp.constant("OSQP_INFTY"))
 _REFINE_MAX_VARIABLES = 2000
 
 
-@dataclass(frozen=True)
+@fast_init
+@dataclass(frozen=True, init=False)
 class _Pass:
     """One OSQP run, checked: the point, what happened, and the verdict of the checks."""
 
