@@ -469,6 +469,7 @@ class CheckedSolver(QPSolver):
         self._l = np.array(problem.l, dtype=np.float64)
         self._u = np.array(problem.u, dtype=np.float64)
         self._row_norms = np.linalg.norm(self._A, axis=1)
+        self._sqrt_nz = math.sqrt(max(problem.n_variables, 1))
         self._mu: float | None = None  # curvature, computed at the first check that needs it
         self._eq_rows = np.zeros(0, dtype=int)  # the equality rows it was computed for
         self._bounds_changed = False
@@ -574,6 +575,29 @@ class CheckedSolver(QPSolver):
         comp = self._complementarity(z, y, mu)
         return float(np.abs(r).max(initial=0.0)), float(np.linalg.norm(r)), comp
 
+    def _quick_accept(self, z: np.ndarray, y: np.ndarray, violation: float, stationarity: float) -> float | None:
+        """The per-step path of :meth:`_assess`: the estimate if the cheap bound accepts ``(z, y)``, else ``None``.
+
+        With the solver's own constraint violation and ``||Pz + q + A'y||_inf``
+        (OSQP's unscaled ``prim_res`` and ``dual_res``): accepted when the
+        violation is at most ``primal_tolerance``, the curvature ``mu`` is
+        positive, and ``sqrt(nz) ||r||_inf / mu`` plus the complementarity
+        term (:meth:`_complementarity`) is at most ``dual_tolerance``. ``None``
+        sends the answer to the full checks, which may still accept it.
+        """
+        if not violation <= self.primal_tolerance:  # also nan
+            return None
+        mu = self.curvature()
+        if not mu > 0.0:  # singular P, or not computed
+            return None
+        dtol = self.dual_tolerance
+        estimate = self._sqrt_nz * stationarity / mu
+        if estimate <= dtol:
+            estimate += self._complementarity(z, y, mu)
+            if estimate <= dtol:
+                return estimate
+        return None
+
     def _assess(
         self,
         z: np.ndarray,
@@ -606,6 +630,10 @@ class CheckedSolver(QPSolver):
                     f"constraint violation {viol:.3g} > tolerance {tol:.1g} x max(1, ||Az||_inf) = {tol * scale:.3g}"
                 )
         stationarity = float("nan") if dual_residual is None else float(dual_residual)
+        if ok and dual_residual is not None and dual is not None:
+            quick = self._quick_accept(z, dual, viol, stationarity)
+            if quick is not None:
+                return _Assessment(viol, stationarity, quick, ())
         estimate = float("nan")
         if not (ok and accurate):
             return _Assessment(viol, stationarity, estimate, tuple(failures))
@@ -618,11 +646,11 @@ class CheckedSolver(QPSolver):
         if mu > 0.0:  # False for nan: not computed
             comp, tried = 0.0, False
             if dual_residual is not None:
-                estimate = math.sqrt(max(z.size, 1)) * stationarity / mu
-                if estimate <= dtol and dual is not None:
+                estimate = self._sqrt_nz * stationarity / mu
+                if dual is not None:
                     comp = self._complementarity(z, dual, mu)
                     estimate += comp
-                if estimate <= dtol:  # within the tolerance whatever ||z||: the per-step fast path
+                if estimate <= dtol:  # within the tolerance whatever ||z||
                     return _Assessment(viol, stationarity, estimate, ())
             limit = dtol * max(1.0, float(np.abs(z).max(initial=0.0)))
             if not estimate <= limit and dual is not None:  # also when estimate is nan

@@ -90,7 +90,7 @@ import scipy.sparse as sp
 
 from .._frozen import fast_init
 from ..errors import InvalidParameterError, SolverError
-from .base import CheckedSolver, QPProblem, QPSolution, _Assessment, primal_violation, silenced
+from .base import CheckedSolver, QPProblem, QPSolution, SolveRecord, _Assessment, primal_violation, silenced
 
 __all__ = ["OSQP_DEFAULTS", "OSQP_FIRST_PASS", "OSQPSolver"]
 
@@ -127,6 +127,7 @@ _POLISH_TEXT = {
     2: " (no active set)",
 }
 _NO_ACTIVE_SET = 2
+_POLISHED = 1
 _INFTY = float(osqp.constant("OSQP_INFTY"))
 #: Largest problem for which the dense ``P^+`` of the empty-active-set refinement is formed at setup.
 _REFINE_MAX_VARIABLES = 2000
@@ -244,10 +245,29 @@ class OSQPSolver(CheckedSolver):
                     l=None if l is None else np.maximum(l, -_INFTY),
                     u=None if u is None else np.minimum(u, _INFTY),
                 )
+        x, y, info, elapsed = self._run()
+        if info.status_val == _SOLVED and info.status_polish == _POLISHED and self._own_residual:
+            t0 = time.perf_counter()
+            estimate = self._quick_accept(x, y, info.prim_res, info.dual_res)
+            if estimate is not None:  # the per-step path: a polished point that the cheap bound accepts
+                record = SolveRecord(
+                    self.name,
+                    info.status,
+                    True,
+                    info.iter,
+                    info.obj_val,
+                    info.prim_res,
+                    info.dual_res,
+                    elapsed + (time.perf_counter() - t0),
+                    {"status_val": _SOLVED, "status_polish": _POLISHED},
+                    estimate,
+                    "",
+                )
+                return QPSolution(x, y, record)
         first = self.first_pass
         if first is None:
-            return self._hand_over(self._checked(*self._run(), final=True))
-        trial = self._checked(*self._run(), final=False)
+            return self._hand_over(self._checked(x, y, info, elapsed, final=True))
+        trial = self._checked(x, y, info, elapsed, final=False)
         if (trial.solved and trial.assessment.accepted) or trial.infeasible:  # a certificate is one at any eps
             return self._hand_over(trial)
         self._osqp.update_settings(**self._accurate)
