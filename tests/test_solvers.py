@@ -514,6 +514,11 @@ def test_osqp_solved_but_inaccurate_on_an_ill_conditioned_mpc_is_refined_to_the_
     assert sol.record.error_estimate <= DUAL_TOLERANCE["default"].value
 
 
+def test_absent_bounds_are_clipped_where_osqp_clips_them():
+    """The adapter hands OSQP the bounds clipped at BOUND_CLIP, as OSQP's own update clips at OSQP_INFTY."""
+    assert base.BOUND_CLIP == float(osqp.constant("OSQP_INFTY"))
+
+
 def test_osqp_runs_a_first_pass_unless_the_caller_chose_the_accuracy():
     problem = _generic_qp()
     assert make_solver("osqp", problem).first_pass == OSQP_FIRST_PASS

@@ -175,6 +175,10 @@ DEFAULT_DUAL_TOLERANCE = Tolerance(
     "are judged relative to the size of the terms (seen: ProxQP complementarity 1e-5, off by that much).",
 )
 
+#: Bounds beyond this are absent sides (OSQP's ``OSQP_INFTY``); infinite ones are clipped to it where
+#: arithmetic needs finite numbers.
+BOUND_CLIP = 1e30
+
 #: Largest problem whose curvature is computed (a dense eigenvalue problem, once per solver): beyond it
 #: the residuals are judged relative to the size of the terms only.
 CURVATURE_MAX_VARIABLES = 4000
@@ -463,26 +467,35 @@ class CheckedSolver(QPSolver):
         self.primal_tolerance = float(primal_tolerance)
         self.dual_tolerance = float(DEFAULT_DUAL_TOLERANCE.value if dual_tolerance is None else dual_tolerance)
         self.verbose = bool(verbose)
-        self._P = np.asarray(problem.P.toarray(), dtype=np.float64)
-        self._A = np.asarray(problem.A.toarray(), dtype=np.float64)
+        self._P = np.ascontiguousarray(problem.P.toarray(), dtype=np.float64)  # C order: faster products
+        self._A = np.ascontiguousarray(problem.A.toarray(), dtype=np.float64)
         self._q = np.array(problem.q, dtype=np.float64)
         self._l = np.array(problem.l, dtype=np.float64)
         self._u = np.array(problem.u, dtype=np.float64)
+        self._l_clipped = np.maximum(self._l, -BOUND_CLIP)
+        self._u_clipped = np.minimum(self._u, BOUND_CLIP)
         self._row_norms = np.linalg.norm(self._A, axis=1)
         self._sqrt_nz = math.sqrt(max(problem.n_variables, 1))
         self._mu: float | None = None  # curvature, computed at the first check that needs it
-        self._eq_rows = np.zeros(0, dtype=int)  # the equality rows it was computed for
+        self._set_rows(np.zeros(0, dtype=int), np.arange(self._l.size))  # the rows mu was computed for
         self._bounds_changed = False
 
     def _take_vectors(self, q, l, u) -> None:
-        """Keep the vectors of this solve (``None`` keeps the previous one)."""
+        """Keep the vectors of this solve (``None`` keeps the previous one), and ``l``, ``u`` clipped.
+
+        The clipped copies ``_l_clipped``, ``_u_clipped`` hold ``±``:data:`BOUND_CLIP`
+        for an absent side: what OSQP is given, and what keeps ``0 x inf``
+        out of :meth:`_complementarity`.
+        """
         if q is not None:
             self._q = q
         if l is not None:
             self._l = l
+            self._l_clipped = np.maximum(l, -BOUND_CLIP)
             self._bounds_changed = True
         if u is not None:
             self._u = u
+            self._u_clipped = np.minimum(u, BOUND_CLIP)
             self._bounds_changed = True
 
     # ------------------------------------------------------------------ curvature
@@ -498,17 +511,33 @@ class CheckedSolver(QPSolver):
             # l is u (one array, as the one-step plans pass): every row is still an equality, no test needed
             if (
                 not self._bounds_changed
-                or not eq.size
+                or not self._eq_count
                 or self._l is self._u
-                or np.array_equal(self._l[eq], self._u[eq])
+                or (self._l[eq] == self._u[eq]).all()
             ):
                 self._bounds_changed = False
                 return self._mu
-        eq = np.flatnonzero(self._l == self._u)
-        self._eq_rows = eq
+        is_eq = self._l == self._u
+        eq = np.flatnonzero(is_eq)
+        self._set_rows(eq, np.flatnonzero(~is_eq))
         self._mu = curvature(self._P, self._A[eq] if eq.size else None)
         self._bounds_changed = False
         return self._mu
+
+    def _set_rows(self, eq: np.ndarray, ineq: np.ndarray) -> None:
+        """Keep the equality rows ``mu`` is computed for, and the others with their part of ``A``.
+
+        A block of rows (the dynamics of a sparse MPC, its bounds) is kept as
+        a slice: a view per step, not a gather.
+        """
+
+        def block(rows: np.ndarray):
+            return slice(int(rows[0]), int(rows[-1]) + 1) if rows.size and rows[-1] - rows[0] + 1 == rows.size else rows
+
+        self._eq_rows, self._eq_count = block(eq), eq.size
+        self._ineq_rows = block(ineq)
+        self._A_ineq = np.ascontiguousarray(self._A[ineq])
+        self._row_norms_ineq = self._row_norms[ineq]
 
     def _seed_curvature(self, eigenvalues: np.ndarray) -> None:
         """Take ``mu`` from the ascending eigenvalues of ``P`` when no row is an equality (saves a solve)."""
@@ -517,7 +546,7 @@ class CheckedSolver(QPSolver):
             mu = float(eigenvalues[0])
             small = _SINGULAR_FACTOR * eigenvalues.size * np.finfo(float).eps * top
             self._mu = 0.0 if mu <= small else mu
-            self._eq_rows = np.zeros(0, dtype=int)
+            self._set_rows(np.zeros(0, dtype=int), np.arange(self._l.size))
 
     # ------------------------------------------------------------------ residuals
     def _objective(self, z: np.ndarray) -> float:
@@ -545,23 +574,27 @@ class CheckedSolver(QPSolver):
         """The complementarity term ``max_i min(|y_i| ||a_i|| / mu, g_i, sqrt(|y_i| g_i / mu))`` of the estimate.
 
         ``g_i >= 0`` is the distance of ``(Az)_i`` to the side ``y_i`` points
-        at (``inf`` for an absent side, so that such a multiplier costs its
-        whole weight ``|y_i| ||a_i|| / mu``). A multiplier of the wrong sign
-        — seen from a polish on a wrongly guessed active set, whose
-        stationarity residual is at rounding level — is counted here. Zero
-        when every row is an equality (``l is u``: any sign is right there).
+        at; an absent side is taken at :data:`BOUND_CLIP`, so that a
+        multiplier there costs its whole weight ``|y_i| ||a_i|| / mu``. A
+        multiplier of the wrong sign — seen from a polish on a wrongly
+        guessed active set, whose stationarity residual is at rounding level
+        — is counted here. Only the rows that were not equalities at the last
+        :meth:`curvature` (which every caller has just run) count: on an
+        equality row any sign is right, and ``g_i`` is its violation, tested
+        already. NaN in ``z`` or ``y`` gives NaN, which no test accepts.
         """
-        y = np.asarray(y, dtype=np.float64)
-        if self._l is self._u or not y.size:
+        if self._l is self._u:
             return 0.0
-        Az = self._A @ z
-        with np.errstate(invalid="ignore"):
-            gap = np.where(y > 0, self._u - Az, np.where(y < 0, Az - self._l, 0.0))
-        gap = np.maximum(gap, 0.0)  # nan (inf - inf) stays nan and fails the test
-        ay = np.abs(y)
+        rows = self._ineq_rows  # the equality rows of the last curvature() check need no sign
+        y = np.asarray(y, dtype=np.float64)[rows]
+        if not y.size:
+            return 0.0
+        Az = self._A_ineq @ z
+        gap = np.where(y > 0, self._u_clipped[rows] - Az, Az - self._l_clipped[rows])
+        np.maximum(gap, 0.0, out=gap)
+        t = np.abs(y) / mu
         # per row the cheapest way to complementarity: drop y_i, move onto the side, or the degenerate bound
-        with np.errstate(invalid="ignore"):
-            comp = np.minimum(np.minimum(ay * self._row_norms / mu, gap), np.sqrt(ay * gap / mu))
+        comp = np.minimum(np.minimum(t * self._row_norms_ineq, gap), np.sqrt(t * gap))
         return float(comp.max())
 
     def _error_terms(self, z: np.ndarray, y: np.ndarray, mu: float) -> tuple[float, float, float]:

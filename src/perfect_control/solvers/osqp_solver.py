@@ -128,7 +128,6 @@ _POLISH_TEXT = {
 }
 _NO_ACTIVE_SET = 2
 _POLISHED = 1
-_INFTY = float(osqp.constant("OSQP_INFTY"))
 #: Largest problem for which the dense ``P^+`` of the empty-active-set refinement is formed at setup.
 _REFINE_MAX_VARIABLES = 2000
 
@@ -239,11 +238,11 @@ class OSQPSolver(CheckedSolver):
             ext = self._ext
             if ext is None:
                 self._osqp.update(q=q, l=l, u=u)
-            else:  # OSQP's update, minus its per-call constant look-ups
+            else:  # OSQP's update minus its constant look-ups; l, u clipped at BOUND_CLIP = OSQP_INFTY, as it does
                 ext.update_data_vec(
                     q=q,
-                    l=None if l is None else np.maximum(l, -_INFTY),
-                    u=None if u is None else np.minimum(u, _INFTY),
+                    l=None if l is None else self._l_clipped,
+                    u=None if u is None else self._u_clipped,
                 )
         x, y, info, elapsed = self._run()
         if info.status_val == _SOLVED and info.status_polish == _POLISHED and self._own_residual:
