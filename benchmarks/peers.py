@@ -44,10 +44,24 @@ __all__ = [
 
 
 def osqp_settings() -> dict:
-    """The package's OSQP settings (the same accuracy for every OSQP-based row)."""
+    """The package's accurate OSQP settings (``OSQP_DEFAULTS``: eps 1e-10, polishing).
+
+    What a loop without the package's checks needs to be reliably within the issues' 1e-6 of the exact
+    answer; every OSQP-based peer uses them.
+    """
     from perfect_control.solvers.osqp_solver import OSQP_DEFAULTS
 
     return dict(OSQP_DEFAULTS)
+
+
+def first_pass_settings() -> dict:
+    """The settings of the package's first pass (``OSQP_DEFAULTS`` updated by ``OSQP_FIRST_PASS``: eps 1e-4).
+
+    A bare loop at these is fast but unchecked: nothing tells it when polishing missed the active set.
+    """
+    from perfect_control.solvers.osqp_solver import OSQP_DEFAULTS, OSQP_FIRST_PASS
+
+    return {**OSQP_DEFAULTS, **OSQP_FIRST_PASS}
 
 
 def _require(module: str, extra: str = "bench"):
@@ -80,12 +94,26 @@ class BareOSQP:
         The inputs ``u(k)`` are the first ``nu`` entries of the QP's variable.
     horizon, ny:
         For the MPC ``theta`` (a zero reference preview when ``y_ref`` is None).
+    settings:
+        OSQP settings; default :func:`osqp_settings`.
     """
 
-    def __init__(self, P, A, base, rows, row_map, theta_parts: str, nu: int, horizon: int = 1, ny: int = 0) -> None:
+    def __init__(
+        self,
+        P,
+        A,
+        base,
+        rows,
+        row_map,
+        theta_parts: str,
+        nu: int,
+        horizon: int = 1,
+        ny: int = 0,
+        settings: dict | None = None,
+    ) -> None:
         nz, m = P.shape[0], A.shape[0]
         self.nu = nu
-        self.settings = osqp_settings()
+        self.settings = osqp_settings() if settings is None else dict(settings)
         base = np.array(base, dtype=float)
         self.q, self.l, self.u = base[:nz].copy(), base[nz : nz + m].copy(), base[nz + m :].copy()
         rows = np.asarray(rows)

@@ -64,10 +64,14 @@ HERE = Path(__file__).resolve().parent
 TOLERANCES: dict[str, tuple[float, str]] = {
     "law": (1e-10, "same arithmetic as numpy's pinv oracle up to rounding (gains precomputed differently)"),
     "batch": (1e-10, "same law, batched products instead of one per run: rounding only"),
-    "qp-osqp": (1e-7, "issue 3: OneStepQP('osqp') agrees with the law to 1e-7 (OSQP eps 1e-10 + polishing)"),
-    "qp-peer": (1e-6, "OSQP at the package's settings behind another interface (no polishing guarantee)"),
+    "qp-osqp": (
+        1e-7,
+        "issue 3: OneStepQP('osqp') agrees with the law to 1e-7 (a checked first pass at eps 1e-4 + polishing, "
+        "else eps 1e-10 + polishing)",
+    ),
+    "qp-peer": (1e-6, "OSQP at the package's accurate settings behind another interface (no polishing guarantee)"),
     "mpc-osqp": (1e-6, "issue 4: the MPC defaults agree with an exact active-set solution to 1e-6"),
-    "mpc-cvxpy": (1e-6, "CVXPY's own QP (states kept as variables) solved by OSQP at the package's settings"),
+    "mpc-cvxpy": (1e-6, "CVXPY's own QP (states kept as variables) solved by OSQP at the package's accurate settings"),
     "mpc-do-mpc": (
         1e-3,
         "do-mpc's standard setup is not tightened: IPOPT at its defaults (tol 1e-8, bound_relax_factor 1e-8) "
@@ -338,6 +342,12 @@ def batch_case(label: str, plant: pc.Plant, batch: int, steps: int) -> Case:
     )
 
 
+#: The bare loop at the package's first-pass settings, for information: what the first pass alone costs
+#: without the checks that make it safe (and without the accurate pass that a refused answer gets).
+BARE_FIRST_PASS = "bare OSQP at the first-pass settings"
+BARE_FIRST_PASS_NOTE = "eps 1e-4 + polish, unchecked"
+
+
 # --------------------------------------------------------------------------- case 2: the one-step QP
 def _records_note(ctrl) -> str:
     hist = getattr(ctrl, "history", None)
@@ -367,9 +377,13 @@ def one_step_case(label: str, plant: pc.Plant, x0: np.ndarray, steps: int, quick
 
         return build
 
-    def bare():
-        base, rows_, row_map = peers.one_step_affine(stage)
-        return peers.BareOSQP(stage.problem.P, stage.problem.A, base, rows_, row_map, "one-step", plant.nu)
+    def bare(settings: dict | None = None) -> Callable[[], object]:
+        def build():
+            base, rows_, row_map = peers.one_step_affine(stage)
+            P, A = stage.problem.P, stage.problem.A
+            return peers.BareOSQP(P, A, base, rows_, row_map, "one-step", plant.nu, settings=settings)
+
+        return build
 
     rows.append(
         controller_row(
@@ -387,12 +401,25 @@ def one_step_case(label: str, plant: pc.Plant, x0: np.ndarray, steps: int, quick
     rows.append(
         controller_row(
             "bare OSQP",
-            bare,
+            bare(),
             episode,
             reference,
             inputs,
             "qp-osqp",
             note=lambda c: f"OSQP API: update + solve; mean {c.iterations // max(c.solves, 1)} iterations",
+        )
+    )
+    rows.append(
+        controller_row(
+            BARE_FIRST_PASS,
+            bare(peers.first_pass_settings()),
+            episode,
+            reference,
+            inputs,
+            "qp-osqp",
+            "bare OSQP",
+            note=lambda c: f"{BARE_FIRST_PASS_NOTE}; mean {c.iterations // max(c.solves, 1)} iterations",
+            judged=False,
         )
     )
     try:
@@ -507,7 +534,7 @@ def mpc_case(label: str, plant: pc.Plant, x0: np.ndarray, N: int, steps: int) ->
     def package(formulation: str) -> Callable[[], object]:
         return lambda: mpc_object(formulation)
 
-    def bare(formulation: str) -> Callable[[], object]:
+    def bare(formulation: str, settings: dict | None = None) -> Callable[[], object]:
         def build():
             if MPC is not None:
                 qp = mpc_object(formulation).qp  # the very matrices the package's row solves
@@ -519,7 +546,9 @@ def mpc_case(label: str, plant: pc.Plant, x0: np.ndarray, N: int, steps: int) ->
                 else:
                     qp = _optional("mpc_problem", "sparse_qp")(plant, N, weights, bounds)
             pr = qp.problem
-            return peers.BareOSQP(pr.P, pr.A, qp.base, qp.rows, qp.row_map, "mpc", plant.nu, horizon=N, ny=plant.ny)
+            return peers.BareOSQP(
+                pr.P, pr.A, qp.base, qp.rows, qp.row_map, "mpc", plant.nu, horizon=N, ny=plant.ny, settings=settings
+            )
 
         return build
 
@@ -559,6 +588,20 @@ def mpc_case(label: str, plant: pc.Plant, x0: np.ndarray, N: int, steps: int) ->
             "mpc-osqp",
             note=lambda c: f"mean {c.iterations // max(c.solves, 1)} iterations",
             judged=False,  # no acceptance checks: on the random plant's condensed QP it stops 4e-4 off DAQP
+        )
+        for f in ("sparse", "condensed")
+    ]
+    rows += [
+        controller_row(
+            f"{BARE_FIRST_PASS}, {f} QP",
+            bare(f, peers.first_pass_settings()),
+            episode,
+            reference,
+            inputs,
+            "mpc-osqp",
+            f"bare OSQP, {f} QP",
+            note=lambda c: f"{BARE_FIRST_PASS_NOTE}; mean {c.iterations // max(c.solves, 1)} iterations",
+            judged=False,
         )
         for f in ("sparse", "condensed")
     ]
