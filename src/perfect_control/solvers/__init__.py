@@ -9,7 +9,8 @@ infeasible constraints) carrying the record.
 
 Solver names:
 
-- ``"osqp"``: OSQP's own Python API, ``update`` + warm start
+- ``"osqp"``: OSQP's own Python API, ``update`` + warm start, a checked
+  first pass at eps 1e-4 and the accurate settings when it is refused
   (:mod:`~perfect_control.solvers.osqp_solver`);
 - ``"qpsolvers:<name>"``: a backend of qpsolvers, solved afresh each call
   (:mod:`~perfect_control.solvers.qpsolvers_solver`);
@@ -83,7 +84,11 @@ _IPM = "interior point at tolerances ~1e-10: the answer approaches the solution 
 
 #: Expected ``|u - u_law|_inf / max(1, |u_law|_inf)`` on the one-step min-norm problem, with the reason.
 EXPECTED_ACCURACY: dict[str, Tolerance] = {
-    "osqp": Tolerance(1e-7, _POLISHED + "; the issue's requirement is 1e-7"),
+    "osqp": Tolerance(
+        1e-7,
+        "ADMM to eps 1e-4 then polishing, the point checked (else ADMM to eps 1e-10 and polishing): exact to "
+        "rounding when polishing succeeds; the issue's requirement is 1e-7",
+    ),
     "qpsolvers:osqp": Tolerance(1e-7, _POLISHED + " (same OSQP, solved from scratch)"),
     "casadi:osqp": Tolerance(1e-7, _POLISHED + " (CasADi's bundled OSQP)"),
     "qpsolvers:daqp": Tolerance(1e-9, _EXACT),
