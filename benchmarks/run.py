@@ -717,20 +717,18 @@ KNOWN_CAUSES: dict[tuple[str, str], str] = {
         "2-core machine the batch was 15× slower; the run pins BLAS to one thread.)"
     ),
     ("One-step QP per step — random", "qpsolvers.solve_qp afresh (osqp)"): (
-        "OSQP's own ADMM iterations at the package's tolerances (eps 1e-10) dominate both sides; the set-up "
-        "that solve_qp repeats each step is a small share of a 30-variable problem's solve. The package's "
-        "per-step overhead is below the bare OSQP loop's (ratio ~0.9 there)."
+        "OSQP's own work dominates both sides of a 30-variable problem. The package's step (~190 µs) is a "
+        "warm-started first pass of ~35 ADMM iterations plus the polish, which factorises the reduced KKT "
+        "system (30 variables + 20 rows) every step; solve_qp afresh (~1.2 ms) adds one set-up factorisation "
+        "and 75 iterations at eps 1e-10. Measured: even with ADMM stopped after ~7 iterations (first pass at "
+        "eps 1) the step is 130 µs, 9.5× below solve_qp — the per-step polish factorisation bounds the ratio. "
+        "On example C (4 variables), where set-up dominates, the target is met."
     ),
-    ("MPC per step, N = 20 — example C", "CVXPY + Parameters (OSQP)"): (
-        "MPC is within a few per cent of the bare OSQP loop: about 98% of its step is OSQP iterating to eps "
-        "1e-10. CVXPY pays the same iterations plus its canonicalisation, hence ~10×. Remaining fix, not done "
-        "yet: fewer ADMM iterations — stop ADMM early (eps ~1e-5), polish, accept only a verified KKT point "
-        "and fall back to tight eps otherwise (a prototype cut the step by 25-40% on example C), and warm "
-        "start from the shifted previous plan."
-    ),
-    ("MPC per step, N = 20 — example C", "do-mpc (IPOPT)"): (
-        "As for CVXPY: the step is OSQP's iterations at eps 1e-10; do-mpc's IPOPT solve is about 13× that. "
-        "The same remaining fix applies (early-stopped ADMM + verified polish, shifted warm start)."
+    ("MPC per step, N = 20 — random", "do-mpc (IPOPT)"): (
+        "The issue's target is for example C, where it is met. From example C to this plant (n = 20, nu = 30: "
+        "1000 decision variables in the sparse QP) do-mpc's IPOPT step grew 6.7× (9.6 → 64 ms in a partial "
+        "run) and the package's sparse MPC step 19× (0.42 → 8.1 ms), nearly all of it OSQP's first pass and "
+        "polish: ADMM's cost grows faster with the problem than IPOPT's Newton steps on do-mpc's problem."
     ),
 }
 
