@@ -426,6 +426,34 @@ def test_a_stationary_point_with_a_wrong_signed_multiplier_is_refused_even_with_
     assert right.record.success and right.record.error_estimate == 0.0
 
 
+def test_the_complementarity_term_is_the_same_for_dense_and_large_sparse_constraint_blocks():
+    """The per-step check multiplies a large sparse block of A as CSR; its term must be the formula's
+    max_i min(|y_i| ||a_i|| / mu, g_i, sqrt(|y_i| g_i / mu)), computed here densely from scratch."""
+    rng = np.random.default_rng(11)
+    n, m = 200, 300
+    A = sp.random(m, n, density=0.02, random_state=3, format="csc") + sp.eye(m, n, format="csc")
+    z = rng.standard_normal(n)
+    Az = A @ z
+    l, u = Az - rng.uniform(0, 1e-3, m), Az + rng.uniform(0, 1e-3, m)
+    u[:20] = np.inf  # absent sides: a multiplier there costs its whole weight
+    y = rng.standard_normal(m) * (rng.uniform(size=m) < 0.3)
+    problem = QPProblem(sp.eye(n, format="csc"), np.zeros(n), A, l, u)
+    solver = _Fixed(problem, z, y)
+    mu = 0.5
+    gap = np.where(y > 0, u - Az, np.where(y < 0, Az - l, 0.0))
+    norms = np.linalg.norm(A.toarray(), axis=1)
+    with np.errstate(invalid="ignore"):
+        terms = np.minimum(np.minimum(np.abs(y) * norms / mu, gap), np.sqrt(np.abs(y) * gap / mu))
+    expected = float(np.nanmax(np.where(y != 0, terms, 0.0)))
+    assert isinstance(solver._A_ineq, sp.csr_matrix)  # the CSR branch is the one exercised
+    assert solver._complementarity(z, y, mu) == pytest.approx(expected, rel=1e-12)
+    dense = _Fixed(QPProblem(problem.P, problem.q, A[:50], l[:50], u[:50]), z, y[:50])
+    assert isinstance(dense._A_ineq, np.ndarray)  # a small block stays dense, same formula
+    assert dense._complementarity(z, y[:50], mu) == pytest.approx(
+        float(np.nanmax(np.where(y[:50] != 0, terms[:50], 0.0))), rel=1e-12
+    )
+
+
 def test_a_failed_solve_names_every_failed_check_with_its_numbers():
     """'failed: status Optimal' said nothing: the solver's own verdict and the checks are both named."""
     problem, _ = _ill_conditioned_2x2()

@@ -186,6 +186,11 @@ CURVATURE_MAX_VARIABLES = 4000
 #: A curvature below this times ``nz * eps * lambda_max`` is rounding: ``P`` is singular there.
 _SINGULAR_FACTOR = 10.0
 
+#: Above this many entries a sparse block of ``A`` (density at most :data:`_SPARSE_DENSITY`) is multiplied
+#: as CSR in the per-step checks.
+_DENSE_PRODUCT_MAX = 20_000
+_SPARSE_DENSITY = 0.1
+
 #: KKT solves the active-set refinement may spend (each corrects the guessed active set once).
 _REFINE_MAX_SOLVES = 10
 
@@ -536,7 +541,12 @@ class CheckedSolver(QPSolver):
 
         self._eq_rows, self._eq_count = block(eq), eq.size
         self._ineq_rows = block(ineq)
-        self._A_ineq = np.ascontiguousarray(self._A[ineq])
+        A_ineq = self._A[ineq]
+        nnz = np.count_nonzero(A_ineq)
+        # a large, sparse block (a sparse MPC's bounds) is multiplied as CSR: scipy's per-call cost (~8 µs)
+        # is paid back above ~2e4 entries (random n = 20, nu = 30 MPC at N = 20: 97 -> 50 µs per check)
+        sparse = A_ineq.size > _DENSE_PRODUCT_MAX and nnz <= _SPARSE_DENSITY * A_ineq.size
+        self._A_ineq = sp.csr_matrix(A_ineq) if sparse else np.ascontiguousarray(A_ineq)
         self._row_norms_ineq = self._row_norms[ineq]
 
     def _seed_curvature(self, eigenvalues: np.ndarray) -> None:
