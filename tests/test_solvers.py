@@ -551,7 +551,7 @@ def test_osqp_runs_a_first_pass_unless_the_caller_chose_the_accuracy():
     problem = _generic_qp()
     assert make_solver("osqp", problem).first_pass == OSQP_FIRST_PASS
     assert OSQP_FIRST_PASS["eps_abs"] > OSQP_DEFAULTS["eps_abs"]  # a first pass is a cheaper one
-    for options in ({"first_pass": False}, {"eps_abs": 1e-6}, {"eps_rel": 1e-8}):
+    for options in ({"first_pass": False}, {"eps_abs": 1e-6}, {"eps_rel": 1e-8}, {"polishing": False}):
         assert make_solver("osqp", problem, options).first_pass is None, options
     partial = make_solver("osqp", problem, {"check_termination": 10})  # the caller's value holds in both passes
     assert "check_termination" not in partial.first_pass and partial.settings["check_termination"] == 10

@@ -21,7 +21,7 @@ Two passes
     passes. On example C's MPC (N = 20, a disturbed closed loop) the first
     pass takes 38 iterations per step instead of 182, with the same inputs to
     1e-14. Options that set ``eps_abs`` or ``eps_rel`` (the caller chose the
-    accuracy), or ``"first_pass": False``, run one pass.
+    accuracy) or turn polishing off, or ``"first_pass": False``, run one pass.
 
 Accurate settings (:data:`OSQP_DEFAULTS`) and why:
 
@@ -158,7 +158,7 @@ class OSQPSolver(CheckedSolver):
         The QP; ``P`` is passed as its upper triangle, as OSQP reads it.
     options:
         OSQP settings overriding :data:`OSQP_DEFAULTS` (e.g. ``{"eps_abs": 1e-6}``,
-        which also turns the first pass off), and the adapter's own
+        which also turns the first pass off, as ``{"polishing": False}`` does), and the adapter's own
         ``"first_pass"`` (bool, default ``True``; see the module docstring).
     primal_tolerance, dual_tolerance:
         Accepted constraint violation and implied error, see
@@ -193,9 +193,9 @@ class OSQPSolver(CheckedSolver):
         settings = {**OSQP_DEFAULTS, **options, "verbose": bool(verbose)}
         self.settings = settings
         chose_accuracy = "eps_abs" in options or "eps_rel" in options
-        self.first_pass = (
+        self.first_pass = (  # without polishing an early-stopped ADMM point is ADMM's: no first pass then
             {k: v for k, v in OSQP_FIRST_PASS.items() if k not in options}
-            if first_pass and not chose_accuracy
+            if first_pass and not chose_accuracy and settings["polishing"]
             else None
         )
         self._accurate = {k: settings[k] for k in self.first_pass or ()}
