@@ -189,6 +189,28 @@ def test_tikhonov_equals_numpys_regularised_solve_or_refuses_by_name(solver):
             assert np.abs(traj.u[k] - exact).max() <= TOL["tikhonov_exact"] * max(1.0, np.abs(exact).max())
 
 
+def test_tikhonov_below_what_double_precision_resolves_is_refused_not_returned_wrong():
+    """With eps = 1e-10 .. 1e-13 the Hessian M'M + eps I of example C has condition ~1e10 .. 1e13: the
+    minimiser is determined only to ~cond x eps_machine. Every answer either agrees with the minimiser
+    (computed by an SVD, which never forms M'M) to the package's 1e-6, or is refused by name — before the
+    rounding floor and the KKT point's own bound were counted, eps = 1e-13 returned an input 2.5e-3 off
+    with an error estimate of 0."""
+    plant, x0 = paper_example("C")
+    u_past, y_ref = np.zeros((plant.delay - 1, plant.nu)), np.ones(plant.ny)
+    r = y_ref - plant.free_response(x0, u_past)
+    U, s, Vt = np.linalg.svd(plant.CB, full_matrices=False)
+    for eps in (1e-10, 1e-11, 1e-12, 1e-13):
+        exact = Vt.T @ ((s / (s**2 + eps)) * (U.T @ r))
+        qp = OneStepQP(plant, "tikhonov", "osqp", eps=eps)
+        try:
+            u = qp.control(x0, u_past, y_ref)
+        except SolverError as exc:
+            assert "own error bound" in exc.record.rejection or "estimated error" in exc.record.rejection
+            continue
+        assert np.abs(u - exact).max() <= 1e-6 * max(1.0, np.abs(exact).max()), eps
+        assert qp.last_record.error_estimate >= np.abs(u - exact).max() * 0.5, eps  # not an understatement
+
+
 # ------------------------------------------------------------ least squares: same output, other input
 def test_least_squares_on_example_c_differs_from_the_law_only_in_ker_cb():
     plant, x0 = paper_example("C")

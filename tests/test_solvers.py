@@ -384,13 +384,17 @@ def test_a_small_residual_along_a_weak_direction_is_refused_by_the_error_it_impl
     assert record.dual_residual == pytest.approx(1e-3 * np.abs(delta).max(), rel=1e-6)
     # the bound ||r|| / mu = 1e-4 is above the tolerance, so the error was measured: |delta|_inf
     assert record.error_estimate == pytest.approx(np.abs(delta).max(), rel=1e-6)
-    pattern = r"distance 8e-05 to the KKT point of its active set > tolerance 1e-06 .*curvature mu = 0.001"
+    pattern = (
+        r"distance 8e-05 to the KKT point of its active set, plus that point's own error bound [0-9.e+-]+, "
+        r"> tolerance 1e-06 .*curvature mu = 0.001"
+    )
     assert re.match(pattern, record.rejection), record.rejection
     assert record.rejection in str(info.value)
     small = _Fixed(problem, z_star + 1e-7 * _V[:, 0], y=[0.0]).solve()  # error 1e-7: within the tolerance
     assert small.record.success
-    # the bound ||r||_2 / mu, exact along this direction (to the rounding of P z + q with |q| = 50)
-    assert small.record.error_estimate == pytest.approx(1e-7, rel=1e-4)
+    # the bound ||r||_2 / mu, exact along this direction, plus the rounding floor of r = Pz + q with
+    # |q| = 50 on mu = 1e-3: sqrt(2) sqrt(k) eps (||P|| ||z|| + ||q||) / mu ~ 5e-11
+    assert 0.999e-7 <= small.record.error_estimate <= 1e-7 + 1e-10
 
 
 def test_a_residual_along_a_stiff_direction_is_measured_against_the_kkt_point_not_refused():
@@ -400,8 +404,10 @@ def test_a_residual_along_a_stiff_direction_is_measured_against_the_kkt_point_no
     z = z_star + 1e-10 * _V[:, 1]  # residual 1e3 x 1e-10 = 1e-7, as above, but the error is 1e-10
     sol = _Fixed(problem, z, y=[0.0]).solve()
     assert sol.record.success and np.array_equal(sol.z, z)  # the solver's own answer is returned, unaltered
-    # the distance to the KKT point, |z - z*|_inf = 1e-10 x 0.8 (to the rounding of a condition-1e6 solve)
-    assert sol.record.error_estimate == pytest.approx(1e-10 * np.abs(_V[:, 1]).max(), rel=0.05)
+    # the distance to the KKT point, |z - z*|_inf = 1e-10 x 0.8, plus that point's own error bound: its
+    # rounding floor sqrt(nz) sqrt(k) eps (||P|| ||z|| + ||q||) / mu ~ 5e-11 on this condition-1e6 problem
+    distance = 1e-10 * np.abs(_V[:, 1]).max()
+    assert 0.95 * distance <= sol.record.error_estimate <= distance + 1e-10
 
 
 def test_a_stationary_point_with_a_wrong_signed_multiplier_is_refused_even_with_a_zero_residual():
@@ -423,7 +429,7 @@ def test_a_stationary_point_with_a_wrong_signed_multiplier_is_refused_even_with_
     assert record.error_estimate == pytest.approx(1.0)
     assert record.rejection.startswith("distance 1 to the KKT point"), record.rejection
     right = _Fixed(problem, [1.0], [0.0], dual_residual=0.0).solve()  # the minimiser, no multiplier
-    assert right.record.success and right.record.error_estimate == 0.0
+    assert right.record.success and right.record.error_estimate <= 1e-15  # the rounding floor of r only
 
 
 def test_the_complementarity_term_is_the_same_for_dense_and_large_sparse_constraint_blocks():
@@ -479,8 +485,8 @@ def test_highs_refusals_name_the_check_and_its_numbers(name):
     record = info.value.record
     assert record.status in ("solved", "Optimal")  # HiGHS itself was content
     assert re.match(
-        r"(estimated error of z|distance) [0-9.e+-]+ (to the KKT point of its active set )?> "
-        r"tolerance 1e-09",
+        r"(estimated error of z|distance) [0-9.e+-]+ (to the KKT point of its active set, plus that point's own "
+        r"error bound [0-9.e+-]+, )?> tolerance 1e-09",
         record.rejection,
     ), record.rejection
     assert record.rejection in str(info.value)

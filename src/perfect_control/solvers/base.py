@@ -481,6 +481,13 @@ class CheckedSolver(QPSolver):
         self._u_clipped = np.minimum(self._u, BOUND_CLIP)
         self._row_norms = np.linalg.norm(self._A, axis=1)
         self._sqrt_nz = math.sqrt(max(problem.n_variables, 1))
+        # For the rounding floor of r = Pz + q + A'y (:meth:`_residual_floor`): ||P||_inf, ||A'||_inf, and
+        # sqrt(k) eps with k the most terms a row of r sums (the typical, not the worst-case, growth).
+        absP, absA = np.abs(self._P), np.abs(self._A)
+        self._P_norm = float(absP.sum(axis=1).max(initial=0.0))
+        self._At_norm = float(absA.sum(axis=0).max(initial=0.0))
+        terms = np.count_nonzero(absP, axis=1) + np.count_nonzero(absA, axis=0) + 1 if self._P.size else np.ones(1)
+        self._rounding = math.sqrt(float(np.max(terms, initial=1))) * np.finfo(np.float64).eps
         self._mu: float | None = None  # curvature, computed at the first check that needs it
         self._set_rows(np.zeros(0, dtype=int), np.arange(self._l.size))  # the rows mu was computed for
         self._bounds_changed = False
@@ -607,16 +614,34 @@ class CheckedSolver(QPSolver):
         comp = np.minimum(np.minimum(t * self._row_norms_ineq, gap), np.sqrt(t * gap))
         return float(comp.max())
 
-    def _error_terms(self, z: np.ndarray, y: np.ndarray, mu: float) -> tuple[float, float, float]:
-        """``(||r||_inf, ||r||_2, complementarity term)`` of the error estimate (see the class docstring).
+    def _residual_floor(self, z: np.ndarray, y: np.ndarray) -> float:
+        r"""What rounding alone leaves in a computed ``r = Pz + q + A'y``, per entry.
 
-        A multiplier on an absent side is dropped first, which moves its weight into the residual ``r``.
+        .. math::  \delta = \sqrt{k}\, \epsilon \,(\|P\|_\infty \|z\|_\infty + \|q\|_\infty
+                   + \|A^T\|_\infty \|y\|_\infty)
+
+        (``k`` the most terms a row sums). A residual at or below it says nothing more: on a curvature
+        ``mu`` the minimiser is only determined to about ``sqrt(nz) delta / mu`` (seen: Tikhonov
+        ``eps = 1e-10`` on example C, a computed residual of exactly 0 at a point 4.4e-7 off).
+        """
+        zmax = float(np.abs(z).max(initial=0.0))
+        ymax = float(np.abs(y).max(initial=0.0)) if y.size else 0.0
+        qmax = float(np.abs(self._q).max(initial=0.0))
+        return self._rounding * (self._P_norm * zmax + qmax + self._At_norm * ymax)
+
+    def _error_terms(self, z: np.ndarray, y: np.ndarray, mu: float) -> tuple[float, float, float]:
+        """``(||r||_inf, ||r||_2 + sqrt(nz) delta, complementarity term)`` of the error estimate.
+
+        See the class docstring; ``delta`` is the rounding floor of ``r``
+        (:meth:`_residual_floor`). A multiplier on an absent side is dropped
+        first, which moves its weight into the residual ``r``.
         """
         y = np.array(y, dtype=np.float64)
         y[((y > 0) & ~np.isfinite(self._u)) | ((y < 0) & ~np.isfinite(self._l))] = 0.0
         r = self._P @ z + self._q + self._A.T @ y
         comp = self._complementarity(z, y, mu)
-        return float(np.abs(r).max(initial=0.0)), float(np.linalg.norm(r)), comp
+        r2 = float(np.linalg.norm(r)) + self._sqrt_nz * self._residual_floor(z, y)
+        return float(np.abs(r).max(initial=0.0)), r2, comp
 
     def _quick_accept(self, z: np.ndarray, y: np.ndarray, violation: float, stationarity: float) -> float | None:
         """The per-step path of :meth:`_assess`: the estimate if the cheap bound accepts ``(z, y)``, else ``None``.
@@ -624,8 +649,9 @@ class CheckedSolver(QPSolver):
         With the solver's own constraint violation and ``||Pz + q + A'y||_inf``
         (OSQP's unscaled ``prim_res`` and ``dual_res``): accepted when the
         violation is at most ``primal_tolerance``, the curvature ``mu`` is
-        positive, and ``sqrt(nz) ||r||_inf / mu`` plus the complementarity
-        term (:meth:`_complementarity`) is at most ``dual_tolerance``. ``None``
+        positive, and ``sqrt(nz) (||r||_inf + delta) / mu`` (``delta`` the
+        rounding floor, :meth:`_residual_floor`) plus the complementarity term
+        (:meth:`_complementarity`) is at most ``dual_tolerance``. ``None``
         sends the answer to the full checks, which may still accept it.
         """
         if not violation <= self.primal_tolerance:  # also nan
@@ -634,7 +660,8 @@ class CheckedSolver(QPSolver):
         if not mu > 0.0:  # singular P, or not computed
             return None
         dtol = self.dual_tolerance
-        estimate = self._sqrt_nz * stationarity / mu
+        y = np.asarray(y, dtype=np.float64)
+        estimate = self._sqrt_nz * (stationarity + self._residual_floor(z, y)) / mu
         if estimate <= dtol:
             estimate += self._complementarity(z, y, mu)
             if estimate <= dtol:
@@ -689,7 +716,8 @@ class CheckedSolver(QPSolver):
         if mu > 0.0:  # False for nan: not computed
             comp, tried = 0.0, False
             if dual_residual is not None:
-                estimate = self._sqrt_nz * stationarity / mu
+                floor = self._residual_floor(z, np.zeros(0) if dual is None else np.asarray(dual, dtype=np.float64))
+                estimate = self._sqrt_nz * (stationarity + floor) / mu
                 if dual is not None:
                     comp = self._complementarity(z, dual, mu)
                     estimate += comp
@@ -705,13 +733,21 @@ class CheckedSolver(QPSolver):
                     point = self._refine_on_active_set(z, y)
                     if point is not None:
                         distance = float(np.abs(z - point[0]).max(initial=0.0))
-                        if not distance <= limit:
+                        # The KKT point is itself computed in floating point: its residuals are rounding, not
+                        # zero, and on a curvature mu they allow an error of ||r_kkt|| / mu (seen: Tikhonov
+                        # eps = 1e-13, cond(P) ~ 1e13, the KKT point 2.5e-3 off the minimiser). Measured
+                        # error = distance + that bound: what is certified, not what is hoped.
+                        _, r2_kkt, comp_kkt = self._error_terms(point[0], point[1], mu)
+                        own = r2_kkt / mu + comp_kkt
+                        measured = distance + own
+                        if not measured <= limit:
                             failures.append(
-                                f"distance {distance:.3g} to the KKT point of its active set > tolerance "
-                                f"{dtol:.1g} x max(1, ||z||_inf) = {limit:.3g} (stationarity residual "
-                                f"||Pz + q + A'y||_inf = {stationarity:.3g}, curvature mu = {mu:.3g} of P)"
+                                f"distance {distance:.3g} to the KKT point of its active set, plus that point's "
+                                f"own error bound {own:.3g}, > tolerance {dtol:.1g} x max(1, ||z||_inf) = "
+                                f"{limit:.3g} (stationarity residual ||Pz + q + A'y||_inf = {stationarity:.3g}, "
+                                f"curvature mu = {mu:.3g} of P)"
                             )
-                        return _Assessment(viol, stationarity, distance, tuple(failures), point, True)
+                        return _Assessment(viol, stationarity, measured, tuple(failures), point, True)
             if not estimate <= limit:
                 failures.append(
                     f"estimated error of z {estimate:.3g} > tolerance {dtol:.1g} x max(1, ||z||_inf) = {limit:.3g} "
