@@ -617,17 +617,20 @@ class CheckedSolver(QPSolver):
     def _residual_floor(self, z: np.ndarray, y: np.ndarray) -> float:
         r"""What rounding alone leaves in a computed ``r = Pz + q + A'y``, per entry.
 
-        .. math::  \delta = \sqrt{k}\, \epsilon \,(\|P\|_\infty \|z\|_\infty + \|q\|_\infty
-                   + \|A^T\|_\infty \|y\|_\infty)
+        .. math::  \delta = \sqrt{k}\, \epsilon \,(\|P\|_\infty \|z\|_2 + \|q\|_2
+                   + \|A^T\|_\infty \|y\|_2)
 
-        (``k`` the most terms a row sums). A residual at or below it says nothing more: on a curvature
-        ``mu`` the minimiser is only determined to about ``sqrt(nz) delta / mu`` (seen: Tikhonov
-        ``eps = 1e-10`` on example C, a computed residual of exactly 0 at a point 4.4e-7 off).
+        (``k`` the most terms a row sums; the 2-norms bound the inf-norms of the
+        rounding analysis). A residual at or below it says nothing more: on a
+        curvature ``mu`` the minimiser is only determined to about
+        ``sqrt(nz) delta / mu`` (seen: Tikhonov ``eps = 1e-10`` on example C, a
+        computed residual of exactly 0 at a point 4.4e-7 off).
         """
-        zmax = float(np.abs(z).max(initial=0.0))
-        ymax = float(np.abs(y).max(initial=0.0)) if y.size else 0.0
-        qmax = float(np.abs(self._q).max(initial=0.0))
-        return self._rounding * (self._P_norm * zmax + qmax + self._At_norm * ymax)
+        # one dot product each, no temporaries: cheap on the per-step path
+        q = self._q
+        zn, qn = math.sqrt(z.dot(z)), math.sqrt(q.dot(q))
+        yn = math.sqrt(y.dot(y)) if y.size else 0.0
+        return self._rounding * (self._P_norm * zn + qn + self._At_norm * yn)
 
     def _error_terms(self, z: np.ndarray, y: np.ndarray, mu: float) -> tuple[float, float, float]:
         """``(||r||_inf, ||r||_2 + sqrt(nz) delta, complementarity term)`` of the error estimate.
@@ -660,7 +663,6 @@ class CheckedSolver(QPSolver):
         if not mu > 0.0:  # singular P, or not computed
             return None
         dtol = self.dual_tolerance
-        y = np.asarray(y, dtype=np.float64)
         estimate = self._sqrt_nz * (stationarity + self._residual_floor(z, y)) / mu
         if estimate <= dtol:
             estimate += self._complementarity(z, y, mu)
@@ -701,7 +703,7 @@ class CheckedSolver(QPSolver):
                 )
         stationarity = float("nan") if dual_residual is None else float(dual_residual)
         if ok and dual_residual is not None and dual is not None:
-            quick = self._quick_accept(z, dual, viol, stationarity)
+            quick = self._quick_accept(z, np.asarray(dual, dtype=np.float64), viol, stationarity)
             if quick is not None:
                 return _Assessment(viol, stationarity, quick, ())
         estimate = float("nan")
