@@ -615,7 +615,7 @@ class CheckedSolver(QPSolver):
         return float(comp.max())
 
     def _residual_floor(self, z: np.ndarray, y: np.ndarray) -> float:
-        r"""What rounding alone leaves in a computed ``r = Pz + q + A'y``, per entry.
+        r"""A cheap upper bound of what rounding alone leaves in a computed ``r = Pz + q + A'y``, per entry.
 
         .. math::  \delta = \sqrt{k}\, \epsilon \,(\|P\|_\infty \|z\|_2 + \|q\|_2
                    + \|A^T\|_\infty \|y\|_2)
@@ -624,7 +624,10 @@ class CheckedSolver(QPSolver):
         rounding analysis). A residual at or below it says nothing more: on a
         curvature ``mu`` the minimiser is only determined to about
         ``sqrt(nz) delta / mu`` (seen: Tikhonov ``eps = 1e-10`` on example C, a
-        computed residual of exactly 0 at a point 4.4e-7 off).
+        computed residual of exactly 0 at a point 4.4e-7 off). The per-step
+        path uses this bound (no products needed); an answer it refuses goes to
+        the full checks, whose floor :meth:`_error_terms` takes from the
+        computed terms ``||Pz||_2 + ||q||_2 + ||A'y||_2`` instead.
         """
         # one dot product each, no temporaries: cheap on the per-step path
         q = self._q
@@ -633,17 +636,23 @@ class CheckedSolver(QPSolver):
         return self._rounding * (self._P_norm * zn + qn + self._At_norm * yn)
 
     def _error_terms(self, z: np.ndarray, y: np.ndarray, mu: float) -> tuple[float, float, float]:
-        """``(||r||_inf, ||r||_2 + sqrt(nz) delta, complementarity term)`` of the error estimate.
+        """``(||r||_inf, ||r||_2 + delta_2, complementarity term)`` of the error estimate.
 
-        See the class docstring; ``delta`` is the rounding floor of ``r``
-        (:meth:`_residual_floor`). A multiplier on an absent side is dropped
+        See the class docstring; ``delta_2 = sqrt(k) eps (||Pz||_2 + ||q||_2 +
+        ||A'y||_2)`` is the rounding floor of the computed ``r`` (see
+        :meth:`_residual_floor`). A multiplier on an absent side is dropped
         first, which moves its weight into the residual ``r``.
         """
         y = np.array(y, dtype=np.float64)
         y[((y > 0) & ~np.isfinite(self._u)) | ((y < 0) & ~np.isfinite(self._l))] = 0.0
-        r = self._P @ z + self._q + self._A.T @ y
+        Pz, Aty = self._P @ z, self._A.T @ y
+        r = Pz + self._q + Aty
         comp = self._complementarity(z, y, mu)
-        r2 = float(np.linalg.norm(r)) + self._sqrt_nz * self._residual_floor(z, y)
+        # the rounding floor from the terms themselves (||Pz||, not ||P|| ||z||: far less pessimistic on a
+        # large dense P — the condensed MPC of the benchmarks' random plant at N = 50, where the bound of
+        # _residual_floor is 1e5 times too large)
+        floor = self._rounding * (np.linalg.norm(Pz) + np.linalg.norm(self._q) + np.linalg.norm(Aty))
+        r2 = float(np.linalg.norm(r)) + float(floor)
         return float(np.abs(r).max(initial=0.0)), r2, comp
 
     def _quick_accept(self, z: np.ndarray, y: np.ndarray, violation: float, stationarity: float) -> float | None:
