@@ -671,13 +671,20 @@ class CheckedSolver(QPSolver):
         mu = self.curvature()
         if not mu > 0.0:  # singular P, or not computed
             return None
-        dtol = self.dual_tolerance
+        estimate = self._cheap_estimate(z, y, stationarity, mu, self.dual_tolerance)
+        return estimate if estimate <= self.dual_tolerance else None
+
+    def _cheap_estimate(self, z: np.ndarray, y: np.ndarray, stationarity: float, mu: float, stop: float) -> float:
+        """``sqrt(nz) (||r||_inf + delta) / mu`` plus the complementarity term, from the solver's own ``||r||_inf``.
+
+        The complementarity term (:meth:`_complementarity`, skipped for an
+        empty ``y``) is only added when the first part is at most ``stop``:
+        beyond it the estimate already fails whatever the term is.
+        """
         estimate = self._sqrt_nz * (stationarity + self._residual_floor(z, y)) / mu
-        if estimate <= dtol:
+        if estimate <= stop and y.size:
             estimate += self._complementarity(z, y, mu)
-            if estimate <= dtol:
-                return estimate
-        return None
+        return estimate
 
     def _assess(
         self,
@@ -711,10 +718,6 @@ class CheckedSolver(QPSolver):
                     f"constraint violation {viol:.3g} > tolerance {tol:.1g} x max(1, ||Az||_inf) = {tol * scale:.3g}"
                 )
         stationarity = float("nan") if dual_residual is None else float(dual_residual)
-        if ok and dual_residual is not None and dual is not None:
-            quick = self._quick_accept(z, np.asarray(dual, dtype=np.float64), viol, stationarity)
-            if quick is not None:
-                return _Assessment(viol, stationarity, quick, ())
         estimate = float("nan")
         if not (ok and accurate):
             return _Assessment(viol, stationarity, estimate, tuple(failures))
@@ -726,15 +729,12 @@ class CheckedSolver(QPSolver):
         mu = self.curvature()
         if mu > 0.0:  # False for nan: not computed
             comp, tried = 0.0, False
-            if dual_residual is not None:
-                floor = self._residual_floor(z, np.zeros(0) if dual is None else np.asarray(dual, dtype=np.float64))
-                estimate = self._sqrt_nz * (stationarity + floor) / mu
-                if dual is not None:
-                    comp = self._complementarity(z, dual, mu)
-                    estimate += comp
+            limit = dtol * max(1.0, float(np.abs(z).max(initial=0.0)))
+            if dual_residual is not None:  # the solver's own residual: the cheap bound first (as _quick_accept)
+                y = np.zeros(0) if dual is None else np.asarray(dual, dtype=np.float64)
+                estimate = self._cheap_estimate(z, y, stationarity, mu, limit)
                 if estimate <= dtol:  # within the tolerance whatever ||z||
                     return _Assessment(viol, stationarity, estimate, ())
-            limit = dtol * max(1.0, float(np.abs(z).max(initial=0.0)))
             if not estimate <= limit and dual is not None:  # also when estimate is nan
                 y = np.asarray(dual, dtype=np.float64)
                 stationarity, r2, comp = self._error_terms(z, y, mu)
