@@ -164,7 +164,7 @@ class BareOSQP:
 
 
 def one_step_affine(stage) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(base, rows, row_map)`` of a one-step :class:`~perfect_control.qp.ParametricQP` stage."""
+    """``(base, rows, row_map)`` of a one-step :class:`~perfect_control.qp.one_step_problem.ParametricQP` stage."""
     pr = stage.problem
     base = np.concatenate([pr.q, pr.l, pr.u])
     full = np.vstack([stage.q_map, stage.l_map, stage.u_map])

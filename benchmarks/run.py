@@ -50,11 +50,13 @@ from pathlib import Path
 import harness
 import numpy as np
 import peers
-from harness import Case, CaseResult, NotAvailable, Row, Setup, Target
+from harness import Case, CaseResult, Row, Setup, Target
 
 import perfect_control as pc
-from perfect_control.prediction import PredictionModel
-from perfect_control.random_plants import random_plant
+from perfect_control.core.random_plants import random_plant
+from perfect_control.mpc.controller import MPC
+from perfect_control.qp.one_step import OneStepQP
+from perfect_control.qp.one_step_problem import build_one_step_qp as build_qp
 
 HERE = Path(__file__).resolve().parent
 
@@ -199,20 +201,6 @@ def tolerance_for(tolerance: str | tuple[float, str], u_ref: np.ndarray) -> tupl
     rel, reason = TOLERANCES[tolerance] if isinstance(tolerance, str) else tolerance
     scale = max(1.0, float(np.max(np.abs(u_ref), initial=0.0)))
     return rel * scale, reason
-
-
-def _optional(module: str, attr: str):
-    """``perfect_control.<module>.<attr>``, or :class:`NotAvailable` while that module is not there yet."""
-    import importlib
-
-    try:
-        mod = importlib.import_module(f"perfect_control.{module}")
-    except ImportError as exc:
-        raise NotAvailable(f"perfect_control.{module} is not available yet ({exc})") from None
-    try:
-        return getattr(mod, attr)
-    except AttributeError:
-        raise NotAvailable(f"perfect_control.{module}.{attr} is not available yet") from None
 
 
 # --------------------------------------------------------------------------- case 1: the law
@@ -362,17 +350,10 @@ def one_step_case(label: str, plant: pc.Plant, x0: np.ndarray, steps: int, quick
     reference = episode.run(PinvOracle(plant))
     inputs = episode.inputs(reference)
     rows: list[Row] = []
-    try:
-        OneStepQP = _optional("one_step", "OneStepQP")
-    except NotAvailable as exc:
-        OneStepQP, missing = None, exc
-    build_qp = _optional("qp", "build_one_step_qp")
     stage = build_qp(plant, "min-norm").stages[0]
 
     def package(solver: str) -> Callable[[], object]:
         def build():
-            if OneStepQP is None:
-                raise missing
             return OneStepQP(plant, "min-norm", solver=solver)
 
         return build
@@ -506,17 +487,10 @@ def mpc_case(label: str, plant: pc.Plant, x0: np.ndarray, N: int, steps: int) ->
     share_first = float(np.mean(oracle.first_active))
     share_any = float(np.mean(oracle.any_active))
 
-    try:
-        MPC = _optional("mpc", "MPC")
-    except NotAvailable as exc:
-        MPC, missing = None, exc
-
     built: dict[str, object] = {}
 
     def mpc_object(formulation: str):
         """One MPC per formulation: the package's row runs it, the bare row reuses its QP matrices."""
-        if MPC is None:
-            raise missing
         if formulation not in built:
             built[formulation] = MPC(
                 plant,
@@ -536,15 +510,7 @@ def mpc_case(label: str, plant: pc.Plant, x0: np.ndarray, N: int, steps: int) ->
 
     def bare(formulation: str, settings: dict | None = None) -> Callable[[], object]:
         def build():
-            if MPC is not None:
-                qp = mpc_object(formulation).qp  # the very matrices the package's row solves
-            else:
-                weights = _optional("mpc_problem", "mpc_weights")(plant, 1.0, R_WEIGHT, 0.0)
-                bounds = _optional("mpc_problem", "mpc_bounds")(plant, -U_BOUND, U_BOUND)
-                if formulation == "condensed":
-                    qp = _optional("mpc_problem", "condensed_qp")(PredictionModel(plant, N), weights, bounds)
-                else:
-                    qp = _optional("mpc_problem", "sparse_qp")(plant, N, weights, bounds)
+            qp = mpc_object(formulation).qp  # the very matrices the package's row solves
             pr = qp.problem
             return peers.BareOSQP(
                 pr.P, pr.A, qp.base, qp.rows, qp.row_map, "mpc", plant.nu, horizon=N, ny=plant.ny, settings=settings
@@ -553,11 +519,10 @@ def mpc_case(label: str, plant: pc.Plant, x0: np.ndarray, N: int, steps: int) ->
         return build
 
     default = "sparse"
-    if MPC is not None:
-        try:
-            default = MPC(plant, N, Q=1.0, R=R_WEIGHT, R_delta=0.0, u_min=-U_BOUND, u_max=U_BOUND).formulation
-        except Exception:  # the row itself will report the error
-            pass
+    try:
+        default = MPC(plant, N, Q=1.0, R=R_WEIGHT, R_delta=0.0, u_min=-U_BOUND, u_max=U_BOUND).formulation
+    except pc.PerfectControlError:  # the row itself will report the error
+        pass
     mpc_default = f"MPC {default}"
 
     def mpc_note(c) -> str:

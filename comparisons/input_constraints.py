@@ -48,13 +48,13 @@ from pathlib import Path
 import numpy as np
 
 from perfect_control import PerfectControl, Plant, SolverError, Trajectory, paper_example, simulate
-from perfect_control.mpc import MPC
-from perfect_control.one_step import OneStepQP
+from perfect_control.analysis.verdicts import Check, check_table, exit_code
+from perfect_control.core.random_plants import random_plant
+from perfect_control.mpc.controller import MPC
+from perfect_control.mpc.relations import closed_loop_cost
 from perfect_control.plotting import save_figure
-from perfect_control.random_plants import random_plant
-from perfect_control.relations import closed_loop_cost
+from perfect_control.qp.one_step import OneStepQP
 from perfect_control.tables import format_table, markdown_table, write_csv
-from perfect_control.verdicts import Check, check_table, exit_code
 
 HORIZON = 20
 R_WEIGHT = 1e-3

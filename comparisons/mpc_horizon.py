@@ -13,7 +13,7 @@ What is expected, with the reason (each a row of the printed table):
   output cost from d on is zero;
 - MPC spends less input energy than the law at every N, and its J is lower
   for N >= 2: the law reaches the least possible output cost, so any policy
-  with a lower J must use less energy (see :mod:`perfect_control.relations`);
+  with a lower J must use less energy (see :mod:`perfect_control.mpc.relations`);
 - J is the same at N = 20 and N = 50 to 1e-6 (relative) on A, B, C: the
   paper's A has eigenvalues 0.27 and -0.07, so the horizon stops mattering
   after a few steps;
@@ -36,11 +36,11 @@ from pathlib import Path
 import numpy as np
 
 from perfect_control import Plant, paper_example
+from perfect_control.analysis.verdicts import Check, check_table, exit_code
+from perfect_control.core.random_plants import random_plant
+from perfect_control.mpc.relations import HorizonStudy, compare_horizons
 from perfect_control.plotting import save_figure
-from perfect_control.random_plants import random_plant
-from perfect_control.relations import HorizonStudy, compare_horizons
 from perfect_control.tables import format_table, markdown_table, write_csv
-from perfect_control.verdicts import Check, check_table, exit_code
 
 R_WEIGHT = 0.1
 TABLE_HORIZONS = (1, 2, 3, 5, 10, 20, 50)

@@ -5,7 +5,7 @@ every solver installed here, in closed loop, on the paper's three examples, a
 seeded family of random rank-deficient plants and one near-rank-deficient
 plant, with a zero and a time-varying reference. Each run is compared with the
 law ``u = (CB)^+ [y_ref(k+d) - f(k)]`` by
-:func:`perfect_control.agreement.compare_runs` (the law is asked at the QP's own
+:func:`perfect_control.analysis.agreement.compare_runs` (the law is asked at the QP's own
 states, so each verdict is a per-step statement; the deviation of the whole run
 is reported beside it).
 
@@ -46,7 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from perfect_control import PerfectControl, Plant, paper_example, rank_factorization
-from perfect_control.agreement import (
+from perfect_control.analysis.agreement import (
     AGREES,
     DISAGREES,
     NOT_MINIMUM_NORM,
@@ -56,11 +56,11 @@ from perfect_control.agreement import (
     Refused,
     compare_runs,
 )
+from perfect_control.core.random_plants import random_plant, theorem_plant
 from perfect_control.errors import SolverError
-from perfect_control.one_step import OneStepQP
 from perfect_control.plotting import save_figure
-from perfect_control.qp import DEFAULT_TIKHONOV_EPS
-from perfect_control.random_plants import random_plant, theorem_plant
+from perfect_control.qp.one_step import OneStepQP
+from perfect_control.qp.one_step_problem import DEFAULT_TIKHONOV_EPS
 from perfect_control.solvers import available_solvers, expected_accuracy, primal_tolerance
 from perfect_control.tables import format_number, format_seconds, format_table, markdown_table, write_csv
 
@@ -219,7 +219,7 @@ def cases(quick: bool) -> list[Case]:
 
 # --------------------------------------------------------------------------- the main table
 def _controller(plant: Plant, formulation: str, solver: str):
-    """The QP controller, or a :class:`~perfect_control.agreement.Refused` stand-in when its set-up raised.
+    """The QP controller, or a :class:`~perfect_control.analysis.agreement.Refused` stand-in when its set-up raised.
 
     So the agreement report files a solver that refuses the problem at set-up
     (SolverError: "rejected") the same way as one that refuses it at the first solve.

@@ -17,7 +17,7 @@ import scipy.linalg as sla
 from conftest import rng_for
 
 from perfect_control import PerfectControl, Plant, SolverError, paper_example
-from perfect_control.agreement import (
+from perfect_control.analysis.agreement import (
     AGREES,
     DISAGREES,
     FAILED,
@@ -29,11 +29,11 @@ from perfect_control.agreement import (
     compare_at_states,
     compare_runs,
 )
+from perfect_control.analysis.verdicts import Check, check_table, exit_code
 from perfect_control.errors import InvalidParameterError, InvalidTypeError
-from perfect_control.one_step import OneStepQP
+from perfect_control.qp.one_step import OneStepQP
 from perfect_control.solvers import available_solvers
 from perfect_control.solvers.base import SolveRecord
-from perfect_control.verdicts import Check, check_table, exit_code
 
 #: Tolerances of these tests, with the reason for each.
 TOL = {
@@ -395,7 +395,7 @@ def test_min_norm_osqp_agrees_over_closed_loop_runs(name, y_ref):
 
 
 def test_mpc_rows_report_the_solver_status_from_last_record():
-    from perfect_control.mpc import MPC
+    from perfect_control.mpc.controller import MPC
 
     plant, x0 = paper_example("C")
     report = compare_runs(plant, {"mpc": MPC(plant, 5, R=1e-3, R_delta=0.0)}, x0, STEPS, y_ref=np.ones(3))

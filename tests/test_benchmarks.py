@@ -20,16 +20,16 @@ SCRIPT = ROOT / "benchmarks" / "run.py"
 #: Rows of the library that must be measured (not "not available", not an error) in every quick run,
 #: with the module each needs: while a module is not in the package yet, its rows must say "not available".
 LIBRARY_ROWS = {
-    "PerfectControl.control": "perfect_control.law",
-    "bare G @ z": "perfect_control.law",
-    "simulate_batch": "perfect_control.simulate",
-    "loop of simulate": "perfect_control.simulate",
-    'OneStepQP("osqp")': "perfect_control.one_step",
-    "bare OSQP": "perfect_control.qp",
-    "MPC sparse": "perfect_control.mpc",
-    "MPC condensed": "perfect_control.mpc",
-    "bare OSQP, sparse QP": "perfect_control.mpc_problem",
-    "bare OSQP, condensed QP": "perfect_control.mpc_problem",
+    "PerfectControl.control": "perfect_control.core.law",
+    "bare G @ z": "perfect_control.core.law",
+    "simulate_batch": "perfect_control.core.simulate",
+    "loop of simulate": "perfect_control.core.simulate",
+    'OneStepQP("osqp")': "perfect_control.qp.one_step",
+    "bare OSQP": "perfect_control.qp.one_step_problem",
+    "MPC sparse": "perfect_control.mpc.controller",
+    "MPC condensed": "perfect_control.mpc.controller",
+    "bare OSQP, sparse QP": "perfect_control.mpc.problem",
+    "bare OSQP, condensed QP": "perfect_control.mpc.problem",
 }
 PEER_ROWS = {
     "qpsolvers.solve_qp afresh (osqp)": "qpsolvers",

@@ -22,13 +22,13 @@ import numpy as np
 import pytest
 
 from perfect_control import PerfectControl, paper_example, simulate
-from perfect_control.cli import main, parse_controller_spec
-from perfect_control.plant_files import load_plant
-from perfect_control.results_io import read_trajectory
+from perfect_control.cli.main import main, parse_controller_spec
+from perfect_control.io.plant_files import load_plant
+from perfect_control.io.results import read_trajectory
 
-HAVE_QP = importlib.util.find_spec("perfect_control.one_step") is not None
-HAVE_MPC = importlib.util.find_spec("perfect_control.mpc") is not None
-needs_qp = pytest.mark.skipif(not HAVE_QP, reason="perfect_control.one_step (OneStepQP) is not in this tree")
+HAVE_QP = importlib.util.find_spec("perfect_control.qp.one_step") is not None
+HAVE_MPC = importlib.util.find_spec("perfect_control.mpc.controller") is not None
+needs_qp = pytest.mark.skipif(not HAVE_QP, reason="perfect_control.qp.one_step (OneStepQP) is not in this tree")
 needs_mpc = pytest.mark.skipif(not (HAVE_QP and HAVE_MPC), reason="OneStepQP / MPC are not in this tree")
 
 #: The trajectory files hold 17 significant digits: the law's run reads back bit for bit.
@@ -313,8 +313,8 @@ def test_bad_options_are_one_line_with_exit_code_2(argv, words, capsys, tmp_path
 
 def test_a_missing_controller_module_is_reported_not_faked(monkeypatch, capsys, tmp_path):
     # As when OneStepQP / MPC are not part of an installation: None in sys.modules makes the import fail.
-    monkeypatch.setitem(sys.modules, "perfect_control.one_step", None)
-    monkeypatch.setitem(sys.modules, "perfect_control.mpc", None)
+    monkeypatch.setitem(sys.modules, "perfect_control.qp.one_step", None)
+    monkeypatch.setitem(sys.modules, "perfect_control.mpc.controller", None)
     for spec in ("qp:osqp", "mpc:10"):
         assert main(["simulate", "paper-c", "--controller", spec, "--out", str(tmp_path / "r.csv")]) == 2
         err = capsys.readouterr().err

@@ -7,7 +7,7 @@ import pytest
 from conftest import rng_for
 
 from perfect_control import PAPER_EXAMPLES, InvalidParameterError, Plant, paper_example
-from perfect_control.random_plants import rank_deficient_plant, theorem_plant
+from perfect_control.core.random_plants import rank_deficient_plant, theorem_plant
 
 
 def test_paper_examples_are_the_non_full_rank_theorem_case(example):

@@ -22,7 +22,7 @@ from perfect_control import (
     paper_example,
     simulate,
 )
-from perfect_control.results_io import read_trajectory, trajectory_columns, write_trajectory
+from perfect_control.io.results import read_trajectory, trajectory_columns, write_trajectory
 
 #: Our simulator against another library's on the same linear recursion: a few dozen
 #: products of O(1) numbers, so agreement to rounding.

@@ -18,7 +18,7 @@ from perfect_control import (
     pinv,
     rank_factorization,
 )
-from perfect_control.random_plants import random_matrix_of_rank
+from perfect_control.core.random_plants import random_matrix_of_rank
 
 SHAPES = [(m, n) for m in (1, 2, 3, 5, 8) for n in (1, 2, 3, 5, 8)]
 

@@ -16,7 +16,7 @@ from perfect_control import (
     RankConditionError,
     simulate,
 )
-from perfect_control.random_plants import random_plant
+from perfect_control.core.random_plants import random_plant
 
 STEPS = 15
 

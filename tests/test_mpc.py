@@ -2,7 +2,7 @@
 
 Oracles: the other formulation (sparse vs condensed) with a second, exact
 active-set solver (DAQP through qpsolvers, qpOASES through CasADi), and
-brute-force rollouts of the plant through ``perfect_control.simulate``.
+brute-force rollouts of the plant through ``perfect_control.core.simulate``.
 """
 
 from __future__ import annotations
@@ -21,8 +21,8 @@ from perfect_control import (
     paper_example,
     simulate,
 )
-from perfect_control.mpc import MPC, MPCPlan, choose_formulation
-from perfect_control.mpc_problem import mpc_bounds, mpc_weights
+from perfect_control.mpc.controller import MPC, MPCPlan, choose_formulation
+from perfect_control.mpc.problem import mpc_bounds, mpc_weights
 from perfect_control.solvers import available_solvers, primal_tolerance
 
 #: Tolerances of these tests, with the reason for each.

@@ -1,7 +1,7 @@
 """The MPC QP builders (condensed and sparse) against brute-force rollouts and an exact QP solver.
 
 No solver of the package is used here: the QP data are checked against
-``perfect_control.simulate`` rollouts of the plant (cost, constraints) and
+``perfect_control.core.simulate`` rollouts of the plant (cost, constraints) and
 solved directly with qpsolvers' DAQP (an exact active-set method) as oracle.
 """
 
@@ -15,9 +15,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from perfect_control import DimensionError, InvalidParameterError, NonFiniteError, paper_example, simulate
-from perfect_control.mpc_problem import condensed_qp, mpc_bounds, mpc_weights, sparse_qp
-from perfect_control.prediction import PredictionModel
-from perfect_control.random_plants import random_plant
+from perfect_control.core.random_plants import random_plant
+from perfect_control.mpc.problem import condensed_qp, mpc_bounds, mpc_weights, sparse_qp
+from perfect_control.qp.prediction import PredictionModel
 
 #: Tolerances of these tests, with the reason for each.
 TOL = {

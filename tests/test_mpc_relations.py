@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from perfect_control import PerfectControl, paper_example, simulate
-from perfect_control.relations import (
+from perfect_control.mpc.relations import (
     closed_loop_cost,
     compare_horizons,
     minimum_norm_limit,
@@ -106,7 +106,7 @@ def test_longer_horizon_trades_deadbeat_for_lower_energy():
 def test_horizon_matters_on_a_slow_plant():
     """A seeded slow random plant (spectral radius 0.97): J and the settling step fall with N; the law's
     inputs diverge (its inverse is internally unstable), MPC's stay bounded."""
-    from perfect_control.random_plants import random_plant
+    from perfect_control.core.random_plants import random_plant
 
     rng = np.random.default_rng(1)
     plant = random_plant(rng, 4, 2, 2, delay=2, spectral_radius=0.97)

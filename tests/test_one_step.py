@@ -20,6 +20,7 @@ import pytest
 from scipy.optimize import lsq_linear
 
 from perfect_control import OneStepQP, PerfectControl, Plant, SolveRecord, paper_example, simulate
+from perfect_control.core.random_plants import rank_deficient_plant
 from perfect_control.errors import (
     DimensionError,
     InvalidParameterError,
@@ -27,9 +28,8 @@ from perfect_control.errors import (
     NonFiniteError,
     SolverError,
 )
-from perfect_control.one_step import one_step_combinations
-from perfect_control.qp import FORMULATIONS
-from perfect_control.random_plants import rank_deficient_plant
+from perfect_control.qp.one_step import one_step_combinations
+from perfect_control.qp.one_step_problem import FORMULATIONS
 from perfect_control.solvers import available_solvers, expected_accuracy
 
 SOLVERS = available_solvers()

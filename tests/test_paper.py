@@ -7,7 +7,7 @@ import csv
 import matplotlib.image as mpimg
 import numpy as np
 
-from perfect_control.cli import main
+from perfect_control.cli.main import main
 
 
 def test_reproduce_paper_writes_figures_and_a_truthful_summary(tmp_path, capsys):

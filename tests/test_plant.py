@@ -14,7 +14,7 @@ from perfect_control import (
     PerfectControlError,
     Plant,
 )
-from perfect_control.random_plants import random_plant
+from perfect_control.core.random_plants import random_plant
 
 A2 = np.eye(2) * 0.5
 B2 = np.ones((2, 3))

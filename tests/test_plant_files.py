@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from perfect_control import PAPER_EXAMPLES, PerfectControlError, paper_example
-from perfect_control.plant_files import (
+from perfect_control.io.plant_files import (
     BUILTIN_PLANTS,
     PlantFileError,
     load_plant,

@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 from perfect_control import PerfectControlError, Plant, PredictionModel, paper_example, simulate
+from perfect_control.core.random_plants import random_plant
 from perfect_control.errors import DimensionError, InvalidParameterError, NonFiniteError
-from perfect_control.random_plants import random_plant
 
 #: Tolerances of this module, with the reason for each.
 TOL = {

@@ -11,7 +11,7 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from perfect_control import PerfectControl, simulate
-from perfect_control.random_plants import rank_deficient_plant, theorem_plant
+from perfect_control.core.random_plants import rank_deficient_plant, theorem_plant
 
 seeds = st.integers(0, 2**32 - 1)
 

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from perfect_control import PerfectControl, Plant, PredictionModel, paper_example
+from perfect_control.core.random_plants import rank_deficient_plant
 from perfect_control.errors import DimensionError, InvalidParameterError, InvalidTypeError
-from perfect_control.qp import FORMULATIONS, build_one_step_qp, input_bounds
-from perfect_control.random_plants import rank_deficient_plant
+from perfect_control.qp.one_step_problem import FORMULATIONS, build_one_step_qp, input_bounds
 
 #: Tolerances of this module, with the reason for each.
 TOL = {

@@ -14,7 +14,7 @@ from perfect_control import (
     PerfectControl,
     simulate,
 )
-from perfect_control.random_plants import random_plant
+from perfect_control.core.random_plants import random_plant
 
 
 class Recorder:
@@ -135,7 +135,7 @@ def test_bad_simulation_input(kwargs, err, words):
 
 @pytest.mark.parametrize("d", [1, 3])
 def test_simulate_batch_equals_looping_simulate(d):
-    from perfect_control.simulate import simulate_batch
+    from perfect_control.core.simulate import simulate_batch
 
     rng = rng_for(d, 42)
     plant = random_plant(rng, 3, 4, 2, d)
@@ -153,7 +153,7 @@ def test_simulate_batch_equals_looping_simulate(d):
 
 
 def test_simulate_batch_refuses_nonlinear_controllers_and_bad_shapes():
-    from perfect_control.simulate import simulate_batch
+    from perfect_control.core.simulate import simulate_batch
 
     plant = random_plant(rng_for(1), 2, 2, 2, 2)
     with pytest.raises(InvalidTypeError, match="linear law"):

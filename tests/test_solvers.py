@@ -25,11 +25,11 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 
 from perfect_control import MPC, PerfectControl, paper_example
+from perfect_control.core.random_plants import random_plant
 from perfect_control.errors import InfeasibleError, InvalidParameterError, InvalidTypeError, SolverError
-from perfect_control.mpc_problem import condensed_qp, mpc_bounds, mpc_weights
-from perfect_control.prediction import PredictionModel
-from perfect_control.qp import FORMULATIONS, build_one_step_qp
-from perfect_control.random_plants import random_plant
+from perfect_control.mpc.problem import condensed_qp, mpc_bounds, mpc_weights
+from perfect_control.qp.one_step_problem import FORMULATIONS, build_one_step_qp
+from perfect_control.qp.prediction import PredictionModel
 from perfect_control.solvers import (
     DUAL_TOLERANCE,
     EXPECTED_ACCURACY,

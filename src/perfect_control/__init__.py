@@ -7,8 +7,19 @@ against QP solvers and extended to MPC.
 
 from typing import TYPE_CHECKING
 
-from .agreement import AgreementReport, AgreementRow, AgreementTolerance, compare_at_states, compare_runs
-from .diagnosis import Diagnosis, diagnose
+from .analysis.agreement import AgreementReport, AgreementRow, AgreementTolerance, compare_at_states, compare_runs
+from .core.diagnosis import Diagnosis, diagnose
+from .core.examples import PAPER_EXAMPLES, paper_example
+from .core.inverses import (
+    least_squares_left_inverse,
+    min_norm_right_inverse,
+    numerical_rank,
+    pinv,
+    rank_factorization,
+)
+from .core.law import PerfectControl
+from .core.plant import Plant
+from .core.simulate import BatchTrajectory, Trajectory, simulate, simulate_batch
 from .errors import (
     DimensionError,
     InfeasibleError,
@@ -19,33 +30,22 @@ from .errors import (
     RankConditionError,
     SolverError,
 )
-from .examples import PAPER_EXAMPLES, paper_example
-from .inverses import (
-    least_squares_left_inverse,
-    min_norm_right_inverse,
-    numerical_rank,
-    pinv,
-    rank_factorization,
-)
-from .law import PerfectControl
-from .plant import Plant
-from .plant_files import PlantFileError, PlantSpec, load_plant
-from .results_io import read_trajectory, write_trajectory
-from .simulate import BatchTrajectory, Trajectory, simulate, simulate_batch
+from .io.plant_files import PlantFileError, PlantSpec, load_plant
+from .io.results import read_trajectory, write_trajectory
 
 if TYPE_CHECKING:  # the names below are imported on first use (see __getattr__)
-    from .mpc import MPC, MPCPlan
-    from .one_step import OneStepQP
-    from .prediction import PredictionModel
+    from .mpc.controller import MPC, MPCPlan
+    from .qp.one_step import OneStepQP
+    from .qp.prediction import PredictionModel
     from .solvers import QPProblem, QPSolution, SolveRecord, available_solvers, make_solver
 
 #: Names whose modules import CasADi and the QP solvers: loaded on first access (PEP 562), so that
 #: ``import perfect_control`` -- and the console script's ``--help`` and ``examples`` -- stay fast.
 _LAZY = {
-    "OneStepQP": "one_step",
-    "MPC": "mpc",
-    "MPCPlan": "mpc",
-    "PredictionModel": "prediction",
+    "OneStepQP": "qp.one_step",
+    "MPC": "mpc.controller",
+    "MPCPlan": "mpc.controller",
+    "PredictionModel": "qp.prediction",
     "QPProblem": "solvers",
     "QPSolution": "solvers",
     "SolveRecord": "solvers",

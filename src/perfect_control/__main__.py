@@ -1,5 +1,5 @@
 """``python -m perfect_control``: the console script."""
 
-from .cli import main
+from .cli.main import main
 
 raise SystemExit(main())

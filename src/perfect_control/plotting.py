@@ -20,8 +20,8 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from .core.simulate import Trajectory
 from .errors import DimensionError, InvalidParameterError
-from .simulate import Trajectory
 
 __all__ = ["plot_trajectory", "plot_comparison", "plot_agreement", "save_figure", "FIGURE_FORMATS"]
 
@@ -250,7 +250,7 @@ def plot_agreement(
     was held to as a tick; a bar past its tolerance is drawn red. Exact zeros
     are drawn at :data:`DIFFERENCE_FLOOR`; NaN (a controller that failed) is
     a grey stub labelled "failed". The norms are Euclidean, as in
-    :class:`~perfect_control.agreement.AgreementRow` (``max_du``, ``max_dy``),
+    :class:`~perfect_control.analysis.agreement.AgreementRow` (``max_du``, ``max_dy``),
     whose values these usually are (``perfect-control compare --plot-agreement``).
 
     Parameters

@@ -16,10 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .examples import PAPER_EXAMPLES, paper_example
-from .law import PerfectControl
-from .simulate import Trajectory, simulate
-from .tables import format_table, write_csv
+from ..core.examples import PAPER_EXAMPLES, paper_example
+from ..core.law import PerfectControl
+from ..core.simulate import Trajectory, simulate
+from ..tables import format_table, write_csv
 
 __all__ = [
     "REFERENCE_LEVEL",
@@ -166,7 +166,7 @@ def write_paper_outputs(
     ``level`` is the reference the runs were made with (for the captions);
     ``progress`` is called once per figure written.
     """
-    from .plotting import plot_trajectory, save_figure
+    from ..plotting import plot_trajectory, save_figure
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

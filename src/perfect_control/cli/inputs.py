@@ -1,6 +1,6 @@
 """What the command line names, parsed and checked: controller specs, numbers, bounds, file names.
 
-The console script (:mod:`perfect_control.cli`) keeps the commands and the
+The console script (:mod:`perfect_control.cli.main`) keeps the commands and the
 argument parser; this module turns the words of the command line into the
 package's objects: a ``law`` / ``qp[:SOLVER]`` / ``mpc:N[:SOLVER]`` spec into
 a :class:`ControllerSpec` and then a controller with the bounds it honours,
@@ -117,16 +117,16 @@ def _import_controller_class(module: str, name: str, spec: ControllerSpec):
 def make_controller(spec: ControllerSpec, plant, bounds: dict[str, Any], args) -> Any:
     """The controller object of ``spec`` for ``plant``, with the bounds that apply to it."""
     if spec.kind == "law":
-        from .law import PerfectControl
+        from ..core.law import PerfectControl
 
         return PerfectControl(plant)
     solver = {} if spec.solver is None else {"solver": spec.solver}
     if spec.kind == "qp":
-        OneStepQP = _import_controller_class("one_step", "OneStepQP", spec)
+        OneStepQP = _import_controller_class("qp.one_step", "OneStepQP", spec)
         input_bounds = {k: v for k, v in bounds.items() if k in ("u_min", "u_max")}
         eps = {} if getattr(args, "eps", None) is None else {"eps": args.eps}
         return OneStepQP(plant, formulation=args.formulation, **solver, **input_bounds, **eps)
-    MPC = _import_controller_class("mpc", "MPC", spec)
+    MPC = _import_controller_class("mpc.controller", "MPC", spec)
     weights = {k: getattr(args, k) for k in ("R", "R_delta") if getattr(args, k, None) is not None}
     outputs = {"output_constraints": "hard"} if getattr(args, "hard_output_bounds", False) else {}
     return MPC(plant, spec.horizon, **weights, **solver, **bounds, **outputs)
@@ -239,7 +239,7 @@ def describe_reference(y_ref) -> str:
 
 def expectation(spec: ControllerSpec, args, bounded: bool):
     """What the comparison expects of a controller, as an ``agreement.Expectation``."""
-    from .verdicts import AGREES, DISAGREES, NOT_MINIMUM_NORM, Expectation
+    from ..analysis.verdicts import AGREES, DISAGREES, NOT_MINIMUM_NORM, Expectation
 
     answered = frozenset({AGREES, NOT_MINIMUM_NORM, DISAGREES})
     if spec.kind == "mpc":

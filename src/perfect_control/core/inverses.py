@@ -25,8 +25,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._validation import as_matrix, as_nonnegative_float
-from .errors import RankConditionError
+from .._validation import as_matrix, as_nonnegative_float
+from ..errors import RankConditionError
 
 __all__ = [
     "default_tolerance",

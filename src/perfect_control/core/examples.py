@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .errors import InvalidParameterError
+from ..errors import InvalidParameterError
 from .plant import Plant
 
 __all__ = ["PAPER_EXAMPLES", "paper_example"]

@@ -4,10 +4,10 @@ At every step the controller solves
 
 .. math::  \\min_{u(k)} \\| y(k+d) - y_{ref}(k+d) \\|^2, \\qquad y(k+d) = f(k) + C B \\, u(k),
 
-in one of the formulations of :mod:`perfect_control.qp`, with a solver of
+in one of the formulations of :mod:`perfect_control.qp.one_step_problem`, with a solver of
 :mod:`perfect_control.solvers`, optionally under input bounds. Without bounds
 ``"min-norm"`` and ``"normal-equations"`` reproduce the closed-form law
-``u = (CB)^+ [y_ref - f]`` of :class:`~perfect_control.law.PerfectControl`;
+``u = (CB)^+ [y_ref - f]`` of :class:`~perfect_control.core.law.PerfectControl`;
 ``"tikhonov"`` is biased by at most ``eps ||r|| / sigma_r^3``;
 ``"least-squares"`` gives the same ``y(k+d)`` but, when ``CB`` is rank
 deficient, an input that differs from the law by a vector of ``ker CB``.
@@ -23,12 +23,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._step_inputs import StepInputBuffer
-from .errors import InvalidTypeError, SolverError
-from .plant import Plant
-from .qp import DEFAULT_TIKHONOV_EPS, FORMULATIONS, OneStepProblem, ParametricQP, build_one_step_qp
-from .solvers import available_solvers, make_solver
-from .solvers.base import QPSolver, SolveRecord
+from ..core._step_inputs import StepInputBuffer
+from ..core.plant import Plant
+from ..errors import InvalidTypeError, SolverError
+from ..solvers import available_solvers, make_solver
+from ..solvers.base import QPSolver, SolveRecord
+from .one_step_problem import DEFAULT_TIKHONOV_EPS, FORMULATIONS, OneStepProblem, ParametricQP, build_one_step_qp
 
 __all__ = ["OneStepQP", "one_step_combinations"]
 
@@ -92,7 +92,7 @@ class OneStepQP:
         The plant to control.
     formulation:
         ``"min-norm"`` (default), ``"normal-equations"``, ``"tikhonov"`` or
-        ``"least-squares"``; see :mod:`perfect_control.qp`.
+        ``"least-squares"``; see :mod:`perfect_control.qp.one_step_problem`.
     solver:
         A name from :func:`~perfect_control.solvers.available_solvers`:
         ``"osqp"``, ``"qpsolvers:<name>"``, ``"casadi:<plugin>"``.
@@ -116,7 +116,7 @@ class OneStepQP:
     Attributes
     ----------
     problem:
-        The :class:`~perfect_control.qp.OneStepProblem` (matrices, maps, bounds).
+        The :class:`~perfect_control.qp.one_step_problem.OneStepProblem` (matrices, maps, bounds).
     solvers:
         One set-up solver per stage.
     last_records:

@@ -8,7 +8,7 @@ The one-step problem minimises the predicted output error over ``u = u(k)``:
 
 with ``f(k) = Phi x(k) + H vec(u_past)`` the free response of eq. (21). The
 data ``M``, ``Phi``, ``H`` are taken from the CasADi model
-:class:`~perfect_control.prediction.PredictionModel` with horizon 1, so the
+:class:`~perfect_control.qp.prediction.PredictionModel` with horizon 1, so the
 QP and the MPC share one predictor. Write the parameter of a step as
 ``p = [x(k); vec(u_past); y_ref(k+d)]``; then ``r = W p`` with
 ``W = [-Phi, -H, I]``, and every QP vector below is a fixed matrix times ``p``:
@@ -17,7 +17,7 @@ per step only vectors change, never a matrix.
 When ``M`` is rank deficient the minimiser is not unique. The *minimum-norm*
 minimiser is the pseudoinverse solution ``u = M^+ r`` of the closed-form law.
 With the skeleton factorisation ``M = F G`` (``F`` full column rank, ``G``
-full row rank, :func:`~perfect_control.inverses.rank_factorization`) the
+full row rank, :func:`~perfect_control.core.inverses.rank_factorization`) the
 formulations are (all in OSQP's form ``min 1/2 z'Pz + q'z, l <= Az <= u``,
 ``z = u(k)``):
 
@@ -61,12 +61,12 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from ._validation import as_nonnegative_float, as_real_array
-from .errors import DimensionError, InvalidParameterError, InvalidTypeError
-from .inverses import least_squares_left_inverse, rank_factorization
-from .plant import Plant
+from .._validation import as_nonnegative_float, as_real_array
+from ..core.inverses import least_squares_left_inverse, rank_factorization
+from ..core.plant import Plant
+from ..errors import DimensionError, InvalidParameterError, InvalidTypeError
+from ..solvers.base import QPProblem
 from .prediction import PredictionModel
-from .solvers.base import QPProblem
 
 __all__ = [
     "FORMULATIONS",
@@ -272,8 +272,8 @@ def build_one_step_qp(
     Parameters
     ----------
     plant:
-        A :class:`~perfect_control.plant.Plant`, or a horizon-1
-        :class:`~perfect_control.prediction.PredictionModel` of one (its
+        A :class:`~perfect_control.core.plant.Plant`, or a horizon-1
+        :class:`~perfect_control.qp.prediction.PredictionModel` of one (its
         Jacobians are the QP data).
     formulation:
         ``"min-norm"``, ``"normal-equations"``, ``"tikhonov"`` or

@@ -37,14 +37,14 @@ from typing import Any
 
 import numpy as np
 
-from ._validation import as_nonnegative_float, as_positive_int
-from .inverses import rank_factorization
-from .law import PerfectControl
-from .mpc import MPC
-from .mpc_problem import mpc_weights
-from .plant import Plant
-from .simulate import Trajectory, simulate
-from .tables import format_table
+from .._validation import as_nonnegative_float, as_positive_int
+from ..core.inverses import rank_factorization
+from ..core.law import PerfectControl
+from ..core.plant import Plant
+from ..core.simulate import Trajectory, simulate
+from ..tables import format_table
+from .controller import MPC
+from .problem import mpc_weights
 
 __all__ = [
     "tikhonov_mpc",
@@ -112,7 +112,7 @@ def minimum_norm_limit(plant: Plant, solver: str = "osqp", **options: Any):
     least ``||u||``, which is the law ``u = M^+ (y_ref - f)`` exactly (and,
     with input bounds, the lexicographic solution).
     """
-    from .one_step import OneStepQP
+    from ..qp.one_step import OneStepQP
 
     return OneStepQP(plant, formulation="min-norm", solver=solver, **options)
 
@@ -125,7 +125,7 @@ def closed_loop_cost(traj: Trajectory, plant: Plant, Q=1.0, R=0.0, R_delta=0.0) 
     the same sum from ``k = d`` on (the outputs the inputs can change),
     ``input = sum_k ||u(k)||^2_R``, ``rate = sum_k ||u(k) - u(k-1)||^2_{R_delta}``
     (``u(-1)`` from the run's history, zero for ``d = 1``), and their sum ``total``;
-    ``energy = sum_k ||u(k)||^2`` unweighted. Weights as for :class:`~perfect_control.mpc.MPC`.
+    ``energy = sum_k ||u(k)||^2`` unweighted. Weights as for :class:`~perfect_control.mpc.controller.MPC`.
     """
     w = mpc_weights(plant, Q, R, R_delta)
     e = traj.output_error
@@ -230,7 +230,7 @@ def compare_horizons(
     """Run the law and ``MPC(plant, N, Q, R, R_delta, **mpc_options)`` for each N in ``horizons``.
 
     Every controller starts from ``x0`` with zero history and gets the same
-    ``y_ref`` and ``disturbance`` (see :func:`~perfect_control.simulate`).
+    ``y_ref`` and ``disturbance`` (see :func:`~perfect_control.core.simulate`).
     Each row reports the closed-loop cost ``J`` with the MPC's weights
     (:func:`closed_loop_cost`), the output cost, the unweighted input energy,
     ``max |u|``, the settling step (:func:`settling_step`) and the wall time per step.

@@ -18,8 +18,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from ._validation import as_positive_int, as_real_array, as_vector
-from .errors import DimensionError, InvalidTypeError, NonFiniteError
+from .._validation import as_positive_int, as_real_array, as_vector
+from ..errors import DimensionError, InvalidTypeError, NonFiniteError
 from .plant import Plant
 
 __all__ = ["Controller", "Trajectory", "simulate", "BatchTrajectory", "simulate_batch"]
@@ -80,7 +80,7 @@ class Trajectory:
 
         ``u`` is NaN in the last row (``u(steps)`` is never computed). Needs
         pandas (``pip install pandas``); the columns are those of the CSV
-        files of :mod:`perfect_control.results_io`.
+        files of :mod:`perfect_control.io.results`.
         """
         try:
             import pandas as pd
@@ -88,7 +88,7 @@ class Trajectory:
             raise ImportError(
                 "Trajectory.to_pandas() needs pandas, which is not installed; install it with `pip install pandas`."
             ) from None
-        from .results_io import trajectory_table
+        from ..io.results import trajectory_table
 
         columns, table = trajectory_table(self)
         frame = pd.DataFrame(table[:, 1:], columns=columns[1:], index=pd.RangeIndex(self.steps + 1, name="k"))

@@ -18,9 +18,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from .._validation import as_matrix
+from ..errors import InvalidParameterError, InvalidTypeError, RankConditionError
 from ._step_inputs import StepInputBuffer
-from ._validation import as_matrix
-from .errors import InvalidParameterError, InvalidTypeError, RankConditionError
 from .inverses import numerical_rank, pinv
 from .plant import Plant
 
@@ -43,7 +43,7 @@ class PerfectControl:
         (nu, ny): any right inverse, ``M X = I``, for a plant with
         ``rank M = ny``; it is checked.
     tol:
-        Rank threshold, see :mod:`perfect_control.inverses`.
+        Rank threshold, see :mod:`perfect_control.core.inverses`.
 
     Notes
     -----

@@ -26,9 +26,9 @@ from functools import cached_property
 import casadi as ca
 import numpy as np
 
-from ._validation import as_positive_int, as_real_array
-from .errors import DimensionError, InvalidTypeError, NonFiniteError
-from .plant import Plant
+from .._validation import as_positive_int, as_real_array
+from ..core.plant import Plant
+from ..errors import DimensionError, InvalidTypeError, NonFiniteError
 
 __all__ = ["PredictionModel"]
 

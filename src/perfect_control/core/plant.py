@@ -16,8 +16,8 @@ from functools import cached_property
 
 import numpy as np
 
-from ._validation import as_history, as_matrix, as_positive_int, as_vector
-from .errors import DimensionError, InvalidParameterError, InvalidTypeError
+from .._validation import as_history, as_matrix, as_positive_int, as_vector
+from ..errors import DimensionError, InvalidParameterError, InvalidTypeError
 
 __all__ = ["Plant"]
 
@@ -243,7 +243,7 @@ class Plant:
     def diagnose(self, tol: float | None = None):
         """Ranks, the rank case, the paper's theorem conditions and controllability.
 
-        See :func:`perfect_control.diagnosis.diagnose`.
+        See :func:`perfect_control.core.diagnosis.diagnose`.
         """
         from .diagnosis import diagnose
 

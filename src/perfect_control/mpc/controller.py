@@ -12,7 +12,7 @@ subject to ``u_min <= u <= u_max``, ``du_min <= u(k+i) - u(k+i-1) <= du_max``
 ``y_min <= y <= y_max`` on the predicted outputs, softened by default; it
 applies ``u(k)`` and repeats (receding horizon). The d-1 inputs already
 issued, ``u_past``, enter the prediction exactly. The QP data come from
-:mod:`perfect_control.mpc_problem`; a solver from
+:mod:`perfect_control.mpc.problem`; a solver from
 :func:`perfect_control.solvers.make_solver` is set up once, and each step
 costs one matrix-vector product plus a warm-started solve with updated vectors.
 
@@ -25,7 +25,7 @@ The last issued input ``u(k-1)``
 
 Relation to the paper: with ``N = 1``, ``Q = I``, ``R = eps I`` and
 ``R_delta = 0`` the input tends to the perfect control law as ``eps -> 0``;
-see :mod:`perfect_control.relations`.
+see :mod:`perfect_control.mpc.relations`.
 """
 
 from __future__ import annotations
@@ -36,11 +36,14 @@ from typing import Any
 
 import numpy as np
 
-from ._frozen import fast_init
-from ._validation import as_positive_int, as_real_array
-from .errors import DimensionError, InfeasibleError, InvalidParameterError, NonFiniteError, SolverError
-from .inverses import numerical_rank
-from .mpc_problem import (
+from .._frozen import fast_init
+from .._validation import as_positive_int, as_real_array
+from ..core.inverses import numerical_rank
+from ..core.plant import Plant
+from ..errors import DimensionError, InfeasibleError, InvalidParameterError, NonFiniteError, SolverError
+from ..qp.prediction import PredictionModel
+from ..solvers.base import SolveRecord
+from .problem import (
     FORMULATIONS,
     MPCQP,
     MPCBounds,
@@ -52,9 +55,6 @@ from .mpc_problem import (
     mpc_weights,
     sparse_qp,
 )
-from .plant import Plant
-from .prediction import PredictionModel
-from .solvers.base import SolveRecord
 
 __all__ = ["MPC", "MPCPlan", "choose_formulation"]
 
@@ -228,13 +228,13 @@ class MPC:
         singular (``R`` and ``R_delta`` singular and ``Gamma`` rank deficient):
         the minimiser would not be unique and different solvers would return
         different inputs. Add a small ``R`` or ``R_delta``, or use
-        :func:`perfect_control.relations.minimum_norm_limit` for the
+        :func:`perfect_control.mpc.relations.minimum_norm_limit` for the
         minimum-norm tie-break of the one-step problem.
 
     Attributes
     ----------
     qp:
-        The :class:`~perfect_control.mpc_problem.MPCQP` (matrices and maps).
+        The :class:`~perfect_control.mpc.problem.MPCQP` (matrices and maps).
     solver:
         The solver object, set up once.
     violation_qp, violation_solver:
@@ -268,7 +268,7 @@ class MPC:
         solver_options: dict[str, Any] | None = None,
         verbose: bool = False,
     ) -> None:
-        from .solvers import make_solver  # looked up at call time: CasADi and the solvers load lazily
+        from ..solvers import make_solver  # looked up at call time: CasADi and the solvers load lazily
 
         if not isinstance(plant, Plant):
             raise InvalidParameterError(f"plant must be a perfect_control.Plant, got {type(plant).__name__}.")
@@ -321,7 +321,7 @@ class MPC:
                 f"the MPC cost is not strictly convex in the inputs: its Hessian (size {H.shape[0]}) has rank "
                 f"{r}, so the minimiser is not unique and solvers would return different inputs. "
                 "Add a small input weight (R=1e-6) or rate weight (R_delta=...), or, for the paper's "
-                "one-step problem, use perfect_control.relations.minimum_norm_limit (the minimum-norm tie-break)."
+                "one-step problem, use perfect_control.mpc.relations.minimum_norm_limit (the minimum-norm tie-break)."
             )
 
     # ------------------------------------------------------------ properties
@@ -339,7 +339,7 @@ class MPC:
         error's record. With prioritised soft bounds it is the record of the second
         stage (the cost); the first stage's is ``last_plan.violation_record``. Every
         controller of the package exposes its latest record under this name, as
-        :attr:`OneStepQP.last_record <perfect_control.one_step.OneStepQP.last_record>` does.
+        :attr:`OneStepQP.last_record <perfect_control.qp.one_step.OneStepQP.last_record>` does.
         """
         return self._last_record
 

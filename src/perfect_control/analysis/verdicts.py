@@ -1,7 +1,7 @@
 """Verdicts and expectations: how a comparison decides about a controller, and judges the outcome.
 
 - :class:`AgreementTolerance` decides the verdict of an agreement row from
-  its measured differences (the mathematics is in :mod:`perfect_control.agreement`):
+  its measured differences (the mathematics is in :mod:`perfect_control.analysis.agreement`):
   ``"agrees"``, ``"not minimum-norm"``, ``"disagrees"``; a controller that
   raised is ``"rejected"`` (``SolverError``) or ``"failed"`` (anything else).
 - :class:`Expectation` says which verdicts a comparison accepts of one
@@ -23,11 +23,11 @@ from typing import TYPE_CHECKING, TextIO
 
 import numpy as np
 
-from ._validation import as_nonnegative_float
-from .errors import InvalidParameterError
+from .._validation import as_nonnegative_float
+from ..errors import InvalidParameterError
 
 if TYPE_CHECKING:
-    from .agreement_report import AgreementRow
+    from .report import AgreementRow
 
 __all__ = [
     "AGREES",

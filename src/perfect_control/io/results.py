@@ -22,8 +22,8 @@ from typing import Any
 
 import numpy as np
 
-from .errors import InvalidParameterError
-from .simulate import Trajectory
+from ..core.simulate import Trajectory
+from ..errors import InvalidParameterError
 
 __all__ = [
     "TRAJECTORY_FORMATS",

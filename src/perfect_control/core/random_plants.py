@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._validation import as_positive_int
-from .errors import InvalidParameterError
+from .._validation import as_positive_int
+from ..errors import InvalidParameterError
 from .plant import Plant
 
 __all__ = ["random_matrix_of_rank", "random_plant", "theorem_plant", "rank_deficient_plant"]

@@ -49,7 +49,7 @@ Three ways to pose the questions:
 - :func:`compare_runs` with ``mode="along"``: the states of the reference's
   own closed-loop run (every controller answers the same questions);
 - :func:`compare_runs` with ``mode="closed-loop"``: every controller runs
-  its own closed loop (via :func:`~perfect_control.simulate`); at each of its
+  its own closed loop (via :func:`~perfect_control.core.simulate`); at each of its
   states the reference is asked the same question, so the verdict stays a
   per-step statement, and the deviation of the whole run from the
   reference's run is reported beside it (``run_max_du``, ``run_max_dy``).
@@ -58,13 +58,13 @@ Three ways to pose the questions:
 
 A controller that keeps the record of its latest solve as ``last_record``
 (a :class:`~perfect_control.solvers.base.SolveRecord`, as
-:class:`~perfect_control.one_step.OneStepQP` and :class:`~perfect_control.mpc.MPC`
+:class:`~perfect_control.qp.one_step.OneStepQP` and :class:`~perfect_control.mpc.controller.MPC`
 do) has its solver name, statuses and iteration count reported in its row.
 A controller that cannot be built can stand in as :class:`Refused`.
 
 This module asks the questions and measures the answers; the rows and the
-report are in :mod:`perfect_control.agreement_report`, the tolerance, the
-verdicts and the expectations of comparisons in :mod:`perfect_control.verdicts`.
+report are in :mod:`perfect_control.analysis.report`, the tolerance, the
+verdicts and the expectations of comparisons in :mod:`perfect_control.analysis.verdicts`.
 Every public name of the three is importable from here.
 """
 
@@ -78,13 +78,13 @@ from typing import Any
 
 import numpy as np
 
-from ._validation import as_positive_int
-from .agreement_report import AgreementReport, AgreementRow
-from .errors import InvalidParameterError, InvalidTypeError, PerfectControlError, SolverError
-from .inverses import numerical_rank, pinv, singular_values
-from .law import PerfectControl
-from .plant import Plant
-from .simulate import simulate
+from .._validation import as_positive_int
+from ..core.inverses import numerical_rank, pinv, singular_values
+from ..core.law import PerfectControl
+from ..core.plant import Plant
+from ..core.simulate import simulate
+from ..errors import InvalidParameterError, InvalidTypeError, PerfectControlError, SolverError
+from .report import AgreementReport, AgreementRow
 from .verdicts import (
     AGREES,
     DISAGREES,
@@ -413,7 +413,7 @@ def compare_at_states(
     tolerance:
         Thresholds of the verdicts; default :class:`AgreementTolerance()`.
     rank_tol:
-        Rank threshold for ``ker(CB)`` / ``range(CB^T)`` (see :mod:`perfect_control.inverses`).
+        Rank threshold for ``ker(CB)`` / ``range(CB^T)`` (see :mod:`perfect_control.core.inverses`).
 
     Returns
     -------
@@ -469,7 +469,7 @@ def compare_runs(
     plant, controllers, reference, tolerance, rank_tol:
         As in :func:`compare_at_states`.
     x0, steps, y_ref, u_history:
-        As in :func:`~perfect_control.simulate` (``y_ref`` may be a constant,
+        As in :func:`~perfect_control.core.simulate` (``y_ref`` may be a constant,
         a (T, ny) array or a callable of k).
     mode:
         ``"closed-loop"`` (default): every controller runs its own closed

@@ -1,10 +1,10 @@
 """The agreement report: one row per controller, measured against the reference.
 
-:func:`perfect_control.agreement.compare_runs` and
-:func:`~perfect_control.agreement.compare_at_states` return an
+:func:`perfect_control.analysis.agreement.compare_runs` and
+:func:`~perfect_control.analysis.agreement.compare_at_states` return an
 :class:`AgreementReport` of :class:`AgreementRow`; the measurements and their
-mathematics are described in :mod:`perfect_control.agreement`, the verdicts
-in :mod:`perfect_control.verdicts`. Norms are Euclidean.
+mathematics are described in :mod:`perfect_control.analysis.agreement`, the verdicts
+in :mod:`perfect_control.analysis.verdicts`. Norms are Euclidean.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from dataclasses import astuple, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from .tables import format_number, format_seconds, format_table, markdown_table, write_csv
+from ..tables import format_number, format_seconds, format_table, markdown_table, write_csv
 from .verdicts import FAILED, REJECTED, AgreementTolerance
 
 __all__ = ["AgreementRow", "AgreementReport"]

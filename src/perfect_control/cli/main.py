@@ -10,7 +10,7 @@ Subcommands::
     perfect-control reproduce-paper --out DIR      the paper's Figures 1-6 and a summary
 
 PLANT is a built-in name (``paper-a``, ``paper-b``, ``paper-c``) or a TOML /
-JSON plant file (:mod:`perfect_control.plant_files`).
+JSON plant file (:mod:`perfect_control.io.plant_files`).
 
 Exit codes: 0 success, 1 a disagreement or solver failure found, 2 bad input
 (a bad plant file, option or output path: one line on stderr, no traceback
@@ -21,7 +21,7 @@ commands that need them, so ``examples`` and ``--help`` start quickly.
 
 This module holds the commands and the argument parser; the words of the
 command line (controller specs, numbers, bounds, file names) are parsed and
-checked in :mod:`perfect_control._cli_inputs`, whose :class:`ControllerSpec`
+checked in :mod:`perfect_control.cli.inputs`, whose :class:`ControllerSpec`
 and :func:`parse_controller_spec` are importable from here.
 """
 
@@ -36,7 +36,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ._cli_inputs import (
+from ..errors import PerfectControlError, SolverError
+from ..plotting import FIGURE_FORMATS
+from ..tables import format_table
+from .inputs import (
     PROG,
     SPEC_HELP,
     ControllerSpec,
@@ -54,9 +57,6 @@ from ._cli_inputs import (
     refuse_given_bounds,
     run_setup,
 )
-from .errors import PerfectControlError, SolverError
-from .plotting import FIGURE_FORMATS
-from .tables import format_table
 
 __all__ = ["main", "build_parser", "ControllerSpec", "parse_controller_spec", "Progress"]
 
@@ -146,14 +146,14 @@ def _headless() -> None:
 
 
 def _load(args):
-    from .plant_files import load_plant
+    from ..io.plant_files import load_plant
 
     return load_plant(args.plant)
 
 
 # --------------------------------------------------------------------------- commands
 def _cmd_examples(args) -> int:
-    from .plant_files import BUILTIN_PLANTS, load_plant, plant_to_json, plant_to_toml
+    from ..io.plant_files import BUILTIN_PLANTS, load_plant, plant_to_json, plant_to_toml
 
     if args.toml or args.json:
         spec = load_plant(args.toml or args.json)
@@ -169,7 +169,7 @@ def _cmd_examples(args) -> int:
 
 def _cmd_solvers(args) -> int:
     try:
-        from .solvers import available_solvers
+        from ..solvers import available_solvers
     except ModuleNotFoundError as exc:
         if exc.name != "perfect_control.solvers" and not str(exc.name).startswith("perfect_control."):
             raise
@@ -193,7 +193,7 @@ def _cmd_diagnose(args) -> int:
 
     import numpy as np
 
-    from .law import PerfectControl
+    from ..core.law import PerfectControl
 
     spec = _load(args)
     plant = spec.plant
@@ -240,8 +240,8 @@ def _cmd_diagnose(args) -> int:
 
 
 def _cmd_simulate(args) -> int:
-    from .results_io import TRAJECTORY_FORMATS, write_trajectory
-    from .simulate import simulate
+    from ..core.simulate import simulate
+    from ..io.results import TRAJECTORY_FORMATS, write_trajectory
 
     out = check_suffix(args.out, TRAJECTORY_FORMATS, "--out")
     plot = check_suffix(args.plot, FIGURE_FORMATS, "--plot")
@@ -282,7 +282,7 @@ def _cmd_simulate(args) -> int:
         print(f"wrote {write_trajectory(traj, prepare_parent(out), metadata=meta)}")
     if plot is not None:
         _headless()
-        from .plotting import plot_trajectory, save_figure
+        from ..plotting import plot_trajectory, save_figure
 
         title = f"{plant.name}: {spec.text}, d = {d}, {describe_reference(y_ref)}"
         print(f"wrote {save_figure(plot_trajectory(traj, title=title), prepare_parent(plot))}")
@@ -290,7 +290,7 @@ def _cmd_simulate(args) -> int:
 
 
 def _cmd_compare(args) -> int:
-    from .agreement import Refused, compare_runs
+    from ..analysis.agreement import Refused, compare_runs
 
     specs: list[ControllerSpec] = args.controllers
     if all(spec.kind == "law" for spec in specs):
@@ -334,8 +334,8 @@ def _cmd_compare(args) -> int:
         _compare_figure(plant, specs, all_bounds, x0, y_ref, args, plot)
     if plot_agreement is not None:
         _headless()
-        from .plotting import plot_agreement as draw
-        from .plotting import save_figure
+        from ..plotting import plot_agreement as draw
+        from ..plotting import save_figure
 
         rows = list(report)
         fig = draw(
@@ -384,8 +384,8 @@ def _compare_figure(plant, specs: list[ControllerSpec], all_bounds, x0, y_ref, a
     Fresh objects, because controllers such as MPC remember their last input.
     """
     _headless()
-    from .plotting import plot_comparison, save_figure
-    from .simulate import simulate
+    from ..core.simulate import simulate
+    from ..plotting import plot_comparison, save_figure
 
     law = ControllerSpec("law", "law")
     runs = {}
@@ -401,7 +401,7 @@ def _compare_figure(plant, specs: list[ControllerSpec], all_bounds, x0, y_ref, a
 
 
 def _cmd_reproduce_paper(args) -> int:
-    from .paper import format_summary, run_paper_examples, write_paper_outputs
+    from ..analysis.paper import format_summary, run_paper_examples, write_paper_outputs
 
     runs = run_paper_examples(steps=args.steps, level=args.level)
     for r in runs:

@@ -38,7 +38,7 @@ With ``1/2 z'Pz + q'z`` the objective equals ``J`` up to a constant of ``theta``
 
 - *condensed*: ``z = [U; s]``; the outputs are eliminated through the CasADi
   prediction model, ``Y = Phi x + H vec(u_past) + Gamma U``
-  (:class:`~perfect_control.prediction.PredictionModel`): a dense Hessian of
+  (:class:`~perfect_control.qp.prediction.PredictionModel`): a dense Hessian of
   size N nu, few constraints.
 - *sparse*: ``z = [U; X; s]`` with ``X = [x(k+d); ...; x(k+d+N-1)]`` and the
   dynamics as equality rows, ``x(k+d) = A^d x(k) + sum_p A^p B u(k-p) + B u(k)``,
@@ -56,11 +56,11 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from ._validation import as_matrix, as_nonnegative_float, as_positive_int, as_real_array
-from .errors import DimensionError, InvalidParameterError, NonFiniteError
-from .plant import Plant
-from .prediction import PredictionModel
-from .solvers.base import QPProblem
+from .._validation import as_matrix, as_nonnegative_float, as_positive_int, as_real_array
+from ..core.plant import Plant
+from ..errors import DimensionError, InvalidParameterError, NonFiniteError
+from ..qp.prediction import PredictionModel
+from ..solvers.base import QPProblem
 
 __all__ = [
     "MPCWeights",

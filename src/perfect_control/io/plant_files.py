@@ -31,10 +31,10 @@ from typing import Any
 
 import numpy as np
 
-from ._validation import as_real_array, as_vector
-from .errors import PerfectControlError
-from .examples import PAPER_EXAMPLES, paper_example
-from .plant import Plant
+from .._validation import as_real_array, as_vector
+from ..core.examples import PAPER_EXAMPLES, paper_example
+from ..core.plant import Plant
+from ..errors import PerfectControlError
 
 if sys.version_info >= (3, 11):
     import tomllib

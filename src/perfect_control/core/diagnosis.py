@@ -36,7 +36,7 @@ class Diagnosis:
     n, nu, ny, delay:
         The plant's sizes.
     rank_B, rank_C, rank_CB:
-        Numerical ranks under ``tolerance`` rule (see :mod:`perfect_control.inverses`).
+        Numerical ranks under ``tolerance`` rule (see :mod:`perfect_control.core.inverses`).
     singular_values_CB:
         All singular values of ``C B``, largest first, so the margin of the
         rank decision can be seen.
