@@ -1,11 +1,13 @@
 """What the command line names, parsed and checked: controller specs, numbers, bounds, file names.
 
-The console script (:mod:`perfect_control.cli.main`) keeps the commands and the
-argument parser; this module turns the words of the command line into the
-package's objects: a ``law`` / ``qp[:SOLVER]`` / ``mpc:N[:SOLVER]`` spec into
-a :class:`ControllerSpec` and then a controller with the bounds it honours,
-``--x0 1,2`` into a checked array. Bad input raises :class:`UsageError`, which
-the console script prints as one line with exit code 2.
+The console script (:mod:`perfect_control.cli.main`) keeps the error handling,
+:mod:`perfect_control.cli.parser` the argument parser and
+:mod:`perfect_control.cli.commands` the commands; this module turns the words
+of the command line into the package's objects: a ``law`` / ``qp[:SOLVER]`` /
+``mpc:N[:SOLVER]`` spec into a :class:`ControllerSpec` and then a controller
+with the bounds it honours, ``--x0 1,2`` into a checked array. Bad input
+raises :class:`UsageError`, which the console script prints as one line with
+exit code 2.
 """
 
 from __future__ import annotations
