@@ -11,7 +11,10 @@
   of them out as the table the programs print.
 
 All of it is data with its reason, so a comparison's verdicts can be read
-(and printed) beside its numbers.
+(and printed) beside its numbers. This module knows nothing of the rows it
+judges beyond their ``verdict`` and ``max_du``: the rows and the report
+(:mod:`perfect_control.analysis.report`) import the verdict words and the
+tolerance from here, never the other way round.
 """
 
 from __future__ import annotations
@@ -19,15 +22,12 @@ from __future__ import annotations
 import sys
 from collections.abc import Iterable
 from dataclasses import dataclass, fields
-from typing import TYPE_CHECKING, TextIO
+from typing import Protocol, TextIO
 
 import numpy as np
 
 from .._validation import as_nonnegative_float
 from ..errors import InvalidParameterError
-
-if TYPE_CHECKING:
-    from .report import AgreementRow
 
 __all__ = [
     "AGREES",
@@ -135,6 +135,13 @@ class AgreementTolerance:
         )
 
 
+class _Judged(Protocol):
+    """What :meth:`Expectation.judge` reads of a row (an :class:`~perfect_control.analysis.report.AgreementRow`)."""
+
+    verdict: str
+    max_du: float
+
+
 @dataclass(frozen=True)
 class Expectation:
     """What a comparison expects of one controller, and why (data for comparison tables).
@@ -171,8 +178,8 @@ class Expectation:
         if self.max_du is not None:
             as_nonnegative_float(self.max_du, "Expectation.max_du")
 
-    def judge(self, row: AgreementRow) -> str:
-        """``"pass"``, ``"rejected"`` (an accepted rejection) or ``"fail"``."""
+    def judge(self, row: _Judged) -> str:
+        """``"pass"``, ``"rejected"`` (an accepted rejection) or ``"fail"`` for an agreement row."""
         if row.verdict == REJECTED:
             return "rejected" if self.rejected_ok else "fail"
         if row.verdict not in self.verdicts:
