@@ -22,7 +22,15 @@ from .._validation import as_positive_int, as_real_array, as_vector
 from ..errors import DimensionError, InvalidTypeError, NonFiniteError
 from .plant import Plant
 
-__all__ = ["Controller", "Trajectory", "simulate", "BatchTrajectory", "simulate_batch"]
+__all__ = [
+    "Controller",
+    "Trajectory",
+    "trajectory_columns",
+    "trajectory_table",
+    "simulate",
+    "BatchTrajectory",
+    "simulate_batch",
+]
 
 
 class Controller(Protocol):
@@ -79,8 +87,8 @@ class Trajectory:
         """The run as a ``pandas.DataFrame`` indexed by ``k``, columns ``x1.., u1.., y1.., y_ref1..``.
 
         ``u`` is NaN in the last row (``u(steps)`` is never computed). Needs
-        pandas (``pip install pandas``); the columns are those of the CSV
-        files of :mod:`perfect_control.io.results`.
+        pandas (``pip install pandas``); the columns are those of
+        :func:`trajectory_table`, as in the CSV files of :mod:`perfect_control.io.results`.
         """
         try:
             import pandas as pd
@@ -88,11 +96,31 @@ class Trajectory:
             raise ImportError(
                 "Trajectory.to_pandas() needs pandas, which is not installed; install it with `pip install pandas`."
             ) from None
-        from ..io.results import trajectory_table
-
         columns, table = trajectory_table(self)
         frame = pd.DataFrame(table[:, 1:], columns=columns[1:], index=pd.RangeIndex(self.steps + 1, name="k"))
         return frame
+
+
+def trajectory_columns(n: int, nu: int, ny: int) -> list[str]:
+    """The column names ``k, x1.., u1.., y1.., y_ref1..`` for the given sizes."""
+    return (
+        ["k"]
+        + [f"x{i + 1}" for i in range(n)]
+        + [f"u{i + 1}" for i in range(nu)]
+        + [f"y{i + 1}" for i in range(ny)]
+        + [f"y_ref{i + 1}" for i in range(ny)]
+    )
+
+
+def trajectory_table(traj: Trajectory) -> tuple[list[str], np.ndarray]:
+    """``(columns, table)``: the trajectory as one float table of shape (steps+1, columns).
+
+    One row per time ``k = 0 ... steps``, columns :func:`trajectory_columns`.
+    The ``u`` cells of the last row (``u(steps)`` is never computed) are NaN.
+    """
+    u = np.vstack([traj.u, np.full((1, traj.u.shape[1]), np.nan)])
+    table = np.hstack([traj.time[:, None].astype(float), traj.x, u, traj.y, traj.y_ref])
+    return trajectory_columns(traj.x.shape[1], traj.u.shape[1], traj.y.shape[1]), table
 
 
 def _reference_function(y_ref, plant: Plant, steps: int) -> Callable[[int], np.ndarray]:

@@ -9,6 +9,10 @@ are empty in CSV (``null`` in JSON, NaN in pandas). The JSON file also keeps
 the delay, the input history before the start and free-form metadata (plant,
 controller), so :func:`read_trajectory` gives back the same
 :class:`~perfect_control.Trajectory`.
+
+The table itself (:func:`trajectory_columns`, :func:`trajectory_table`) is
+built in :mod:`perfect_control.core.simulate`, next to the trajectory, and is
+importable from here too; this module only reads and writes files.
 """
 
 from __future__ import annotations
@@ -22,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from ..core.simulate import Trajectory
+from ..core.simulate import Trajectory, trajectory_columns, trajectory_table
 from ..errors import InvalidParameterError
 
 __all__ = [
@@ -36,27 +40,6 @@ __all__ = [
 #: File suffixes :func:`write_trajectory` understands.
 TRAJECTORY_FORMATS = (".csv", ".json")
 _JSON_FORMAT = "perfect-control trajectory 1"
-
-
-def trajectory_columns(n: int, nu: int, ny: int) -> list[str]:
-    """The column names ``k, x1.., u1.., y1.., y_ref1..`` for the given sizes."""
-    return (
-        ["k"]
-        + [f"x{i + 1}" for i in range(n)]
-        + [f"u{i + 1}" for i in range(nu)]
-        + [f"y{i + 1}" for i in range(ny)]
-        + [f"y_ref{i + 1}" for i in range(ny)]
-    )
-
-
-def trajectory_table(traj: Trajectory) -> tuple[list[str], np.ndarray]:
-    """``(columns, table)``: the trajectory as one float table of shape (steps+1, columns).
-
-    The ``u`` cells of the last row (``u(steps)`` is never computed) are NaN.
-    """
-    u = np.vstack([traj.u, np.full((1, traj.u.shape[1]), np.nan)])
-    table = np.hstack([traj.time[:, None].astype(float), traj.x, u, traj.y, traj.y_ref])
-    return trajectory_columns(traj.x.shape[1], traj.u.shape[1], traj.y.shape[1]), table
 
 
 def _suffix(path: Path) -> str:
