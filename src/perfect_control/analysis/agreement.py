@@ -79,10 +79,11 @@ from typing import Any
 import numpy as np
 
 from .._validation import as_positive_int
+from ..core._step_inputs import is_exact_finite
 from ..core.inverses import numerical_rank, pinv, singular_values
 from ..core.law import PerfectControl
 from ..core.plant import Plant
-from ..core.simulate import simulate
+from ..core.simulate import _closed_loop
 from ..errors import InvalidParameterError, InvalidTypeError, PerfectControlError, SolverError
 from .report import AgreementReport, AgreementRow
 from .verdicts import (
@@ -156,8 +157,12 @@ class Refused:
 class _Probe:
     """Wraps a controller: times each call, keeps the questions, answers and solve records.
 
-    After the wrapped controller raises, the probe remembers the error and
-    raises :class:`_Stopped`.
+    The probe is asked only with data checked where it entered: by the
+    closed loop (rows of its checked arrays) or from questions checked on
+    entry, so it copies them without checking them again. The controller's
+    answer is the data that enters here: the probe checks it, and after the
+    wrapped controller raises or answers with something that is not an input
+    vector, it remembers the error and raises :class:`_Stopped`.
     """
 
     def __init__(self, plant: Plant, controller: Any) -> None:
@@ -169,14 +174,11 @@ class _Probe:
         self.records: list[Any] = []
         self.error: BaseException | None = None
         self.error_verdict = ""
+        self._u_shape = (plant.nu,)
 
     def control(self, x, u_past, y_ref) -> np.ndarray:
         plant = self.plant
-        q = _Question(
-            np.array(x, dtype=float),
-            np.array(plant.check_history(u_past), dtype=float),
-            np.zeros(plant.ny) if y_ref is None else np.array(y_ref, dtype=float),
-        )
+        q = _Question(np.array(x), np.array(u_past), np.zeros(plant.ny) if y_ref is None else np.array(y_ref))
         t0 = time.perf_counter()
         try:
             u = self.controller.control(q.x.copy(), q.u_past.copy(), q.y_ref.copy())
@@ -185,10 +187,13 @@ class _Probe:
             self._stop(exc, REJECTED)
         except Exception as exc:  # noqa: BLE001 - a comparison must survive any controller
             self._stop(exc, FAILED)
-        try:
-            u = np.array(plant.check_input(u, "u"), dtype=float)
-        except PerfectControlError as exc:
-            self._stop(exc, FAILED)
+        if is_exact_finite(u, self._u_shape):  # the cheap check, else the full one
+            u = np.array(u, dtype=float)
+        else:
+            try:
+                u = np.array(plant.check_input(u, "u"), dtype=float)
+            except PerfectControlError as exc:
+                self._stop(exc, FAILED)
         self.questions.append(q)
         self.answers.append(u)
         self.times.append(elapsed)
@@ -258,7 +263,8 @@ def _row(
     k = len(probe.answers)
     u = np.array(probe.answers).reshape(k, plant.nu)
     u_ref = u_ref.reshape(k, plant.nu)
-    f = np.array([plant.free_response(q.x, q.u_past) for q in probe.questions]).reshape(k, plant.ny)
+    Phi, H = plant.free_response_matrices  # f = Phi x + H vec(u_past) of the (checked) questions
+    f = np.array([Phi @ q.x + H @ q.u_past.reshape(-1) for q in probe.questions]).reshape(k, plant.ny)
     y_ref = np.array([q.y_ref for q in probe.questions]).reshape(k, plant.ny)
     du = u - u_ref
     du_range = du @ geo.range_projector.T  # the projector is symmetric; .T for clarity of the row layout
@@ -491,7 +497,7 @@ def compare_runs(
     geo = _Geometry(plant, rank_tol)
     ref_probe = _Probe(plant, ref)
     try:
-        ref_run = simulate(plant, ref_probe, x0, steps, y_ref=y_ref, u_history=u_history)
+        ref_run = _closed_loop(plant, ref_probe, x0, steps, y_ref, u_history, None, check_u=False)
     except _Stopped:
         raise _reference_failed(
             ref_name, ref_probe, f"at step {len(ref_probe.answers)} of its own run"
@@ -507,7 +513,7 @@ def compare_runs(
             continue
         run = None
         try:
-            run = simulate(plant, probe, x0, steps, y_ref=y_ref, u_history=u_history)
+            run = _closed_loop(plant, probe, x0, steps, y_ref, u_history, None, check_u=False)
         except _Stopped:
             pass
         k = len(probe.answers)

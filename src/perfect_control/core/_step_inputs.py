@@ -20,10 +20,22 @@ import numpy as np
 
 from .plant import Plant
 
-__all__ = ["StepInputBuffer"]
+__all__ = ["StepInputBuffer", "is_exact_finite"]
 
 _ndarray = np.ndarray
 _isfinite = math.isfinite
+
+
+def is_exact_finite(value, shape: tuple[int]) -> bool:
+    """Whether ``value`` is a plain float vector of exactly ``shape`` (a 1-tuple) with finite entries.
+
+    The cheap check of a vector: finiteness is read from the squared norm
+    ``v . v`` (NaN and inf propagate through it). ``False`` does not mean the
+    value is bad, only that it needs the full check of
+    :mod:`perfect_control._validation`: another type or shape, or finite
+    entries beyond 1e154, which overflow the norm.
+    """
+    return type(value) is _ndarray and value.shape == shape and value.dtype.kind == "f" and _isfinite(value.dot(value))
 
 
 class StepInputBuffer:

@@ -8,6 +8,14 @@ it now, which is ``u(k-d+1)``:
 .. math::  x(k+1) = A x(k) + B u(k-d+1) + w(k), \\qquad y(k) = C x(k).
 
 Inputs with negative time index come from ``u_history`` (zeros by default).
+
+Validation happens where data enters: :func:`simulate` checks ``x0``,
+``u_history``, ``y_ref`` and the disturbance once, before the loop, and each
+input a controller returns as it comes back. What the loop hands the
+controller (``x(k)``, ``u_past``, ``y_ref(k+d)``) are rows of those checked
+float arrays, of the exact shapes the controller expects, so the controller's
+own check of its arguments takes its cheap path
+(:class:`~perfect_control.core._step_inputs.StepInputBuffer`).
 """
 
 from __future__ import annotations
@@ -20,6 +28,7 @@ import numpy as np
 
 from .._validation import as_positive_int, as_real_array, as_vector
 from ..errors import DimensionError, InvalidTypeError, NonFiniteError
+from ._step_inputs import is_exact_finite
 from .plant import Plant
 
 __all__ = [
@@ -205,6 +214,19 @@ def simulate(
         raise InvalidTypeError(
             f"controller must have a method control(x, u_past, y_ref), got {type(controller).__name__}."
         )
+    return _closed_loop(plant, controller, x0, steps, y_ref, u_history, disturbance, check_u=True)
+
+
+def _closed_loop(
+    plant: Plant, controller: Any, x0, steps: int, y_ref, u_history, disturbance, *, check_u: bool
+) -> Trajectory:
+    """The loop of :func:`simulate`, for a plant and a controller already checked.
+
+    ``check_u=False`` leaves out the check of each input the controller
+    returns: only for a caller whose controller checks its own answers (the
+    agreement comparison's probe checks every answer and ends the run on a
+    bad one).
+    """
     steps = as_positive_int(steps, "steps")
     d, n, nu = plant.delay, plant.n, plant.nu
     x = plant.check_state(x0)
@@ -212,6 +234,8 @@ def simulate(
     reference = _reference_function(y_ref, plant, steps)
     w = _disturbance_function(disturbance, plant, steps)
 
+    A, B = plant.A, plant.B
+    u_shape = (nu,)
     xs = np.empty((steps + 1, n))
     us = np.empty((steps, nu))
     refs = np.empty((steps + 1, plant.ny))
@@ -223,13 +247,11 @@ def simulate(
         refs[k] = reference(k)
         u_past = inputs[k : k + d - 1][::-1]  # u(k-1), ..., u(k-d+1)
         u = controller.control(xs[k], u_past, reference(k + d))
-        try:
-            u = as_vector(u, f"the controller's u({k})", nu)
-        except (DimensionError, NonFiniteError, InvalidTypeError) as exc:
-            raise type(exc)(f"{exc} The controller {type(controller).__name__} returned it at step {k}.") from None
+        if check_u and not is_exact_finite(u, u_shape):  # the cheap check, else the full one
+            u = _checked_input(u, k, controller, nu)
         us[k] = u
         inputs[k + d - 1] = u
-        x_next = plant.A @ xs[k] + plant.B @ inputs[k]  # inputs[k] is u(k-d+1)
+        x_next = A @ xs[k] + B @ inputs[k]  # inputs[k] is u(k-d+1)
         wk = w(k)
         if wk is not None:
             x_next = x_next + wk
@@ -239,6 +261,14 @@ def simulate(
     for a in (xs, us, ys, refs, history):
         a.setflags(write=False)
     return Trajectory(x=xs, u=us, y=ys, y_ref=refs, u_history=history, delay=d)
+
+
+def _checked_input(u, k: int, controller: Any, nu: int) -> np.ndarray:
+    """A controller's answer at step k as a finite input vector of length nu, or the package's error naming both."""
+    try:
+        return as_vector(u, f"the controller's u({k})", nu)
+    except (DimensionError, NonFiniteError, InvalidTypeError) as exc:
+        raise type(exc)(f"{exc} The controller {type(controller).__name__} returned it at step {k}.") from None
 
 
 @dataclass(frozen=True)
