@@ -397,8 +397,9 @@ def markdown_report(
     intro: Sequence[str],
     findings: Sequence[str],
     tolerances: Sequence[tuple[str, float, str]],
+    kept: Sequence[str] = (),
 ) -> str:
-    """The whole RESULTS.md text."""
+    """The whole RESULTS.md text; ``kept``: the lines of a hand-written section, placed after the findings."""
     lines = ["# Benchmark results", ""]
     if quick:
         lines += [
@@ -417,6 +418,8 @@ def markdown_report(
     lines += ["## Summary of the targets", "", markdown_table(("case", "row", "ratio", "target", "met?"), summary), ""]
     if findings:
         lines += ["## Findings", ""] + list(findings) + [""]
+    if kept:
+        lines += [*kept, ""] if kept[-1].strip() else list(kept)
     lines += ["## Cases", ""]
     for cr in case_results:
         lines += case_table(cr)

@@ -46,8 +46,8 @@ __all__ = [
 def osqp_settings() -> dict:
     """The package's accurate OSQP settings (``OSQP_DEFAULTS``: eps 1e-10, polishing).
 
-    What a loop without the package's checks needs to be reliably within the issues' 1e-6 of the exact
-    answer; every OSQP-based peer uses them.
+    What a loop without the package's checks needs to be reliably within the MPC cases' tolerance (1e-6)
+    of the exact answer; every OSQP-based peer uses them.
     """
     from perfect_control.solvers.osqp_solver import OSQP_DEFAULTS
 

@@ -29,10 +29,9 @@ from __future__ import annotations
 
 import os
 
-# Single-threaded BLAS for every row, set before numpy loads: on this shared 2-core machine
-# OpenBLAS's threads spin against other processes and made the batched simulation of the
-# random plant 15x slower (31 us instead of 1.7 us per plant-step). The ratios then compare
-# algorithms, not thread scheduling. An explicit setting in the environment wins.
+# Single-threaded BLAS for every row, set before numpy loads: on a shared machine BLAS threads compete
+# with other processes, which makes the small products of these cases slower and noisier. With one thread
+# the ratios compare algorithms, not thread scheduling. An explicit setting in the environment wins.
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
@@ -68,17 +67,17 @@ TOLERANCES: dict[str, tuple[float, str]] = {
     "batch": (1e-10, "same law, batched products instead of one per run: rounding only"),
     "qp-osqp": (
         1e-7,
-        "issue 3: OneStepQP('osqp') agrees with the law to 1e-7 (a checked first pass at eps 1e-4 + polishing, "
+        "OneStepQP('osqp') agrees with the law to 1e-7 (a checked first pass at eps 1e-4 + polishing, "
         "else eps 1e-10 + polishing)",
     ),
     "qp-peer": (1e-6, "OSQP at the package's accurate settings behind another interface (no polishing guarantee)"),
-    "mpc-osqp": (1e-6, "issue 4: the MPC defaults agree with an exact active-set solution to 1e-6"),
+    "mpc-osqp": (1e-6, "the MPC defaults agree with an exact active-set solution to 1e-6"),
     "mpc-cvxpy": (1e-6, "CVXPY's own QP (states kept as variables) solved by OSQP at the package's accurate settings"),
     "mpc-do-mpc": (
         1e-3,
         "do-mpc's standard setup is not tightened: IPOPT at its defaults (tol 1e-8, bound_relax_factor 1e-8) "
-        "stops within ~6e-4 of the exact inputs on the random plant (~4e-6 on example C) — the weak input "
-        "weight 1e-3 turns a small KKT error into a large input error; ipopt.tol = 1e-10 only brings it to ~2e-5",
+        "stops short of the exact inputs, and the weak input weight 1e-3 turns a small KKT error into a large "
+        "input error",
     ),
 }
 
@@ -552,7 +551,7 @@ def mpc_case(label: str, plant: pc.Plant, x0: np.ndarray, N: int, steps: int) ->
             inputs,
             "mpc-osqp",
             note=lambda c: f"mean {c.iterations // max(c.solves, 1)} iterations",
-            judged=False,  # no acceptance checks: on the random plant's condensed QP it stops 4e-4 off DAQP
+            judged=False,  # no acceptance checks: its disagreement is a finding about the baseline, not a failure
         )
         for f in ("sparse", "condensed")
     ]
@@ -605,7 +604,7 @@ def mpc_case(label: str, plant: pc.Plant, x0: np.ndarray, N: int, steps: int) ->
             f"{scale:g}·x0 with a seeded random state disturbance (σ = {sigma:g}).",
             f"Bounds active: u(k) at a bound in {share_first:.0%} of the steps, some planned input at a bound "
             f"in {share_any:.0%} (reference: the condensed QP built with numpy, solved exactly by DAQP).",
-            "The do-mpc target (≥ 20×) is the MPC issue's, at N = 20; at other N its ratio is for information.",
+            "The do-mpc target (≥ 20×) is set at N = 20; at other N its ratio is for information.",
         ),
     )
 
@@ -665,47 +664,6 @@ def _profile_group(file: str, func: str) -> str:
     return "other (Python builtins)"
 
 
-#: What the profiles and side experiments of this project found behind each missed target, keyed by
-#: (a word of the case title, the row name): the explanation printed under the miss, so RESULTS.md says
-#: what remains and why. Measured on 2026-12-13 (see the CHANGELOG); re-check when a row changes.
-KNOWN_CAUSES: dict[tuple[str, str], str] = {
-    ("Law per step — random", "PerfectControl.control"): (
-        "A fixed cost of about 3 µs (a type/shape look at the three arguments, copies into one buffer, one "
-        "finiteness test p·p) against a 30 × 135 product of about 2.7 µs. Already trimmed from 26 µs (generic "
-        "validation) to 5-6 µs; what is left is the validation the package promises on every call."
-    ),
-    ("Batched simulation — random", "loop of simulate"): (
-        "Flop-bound, not overhead-bound: a plant-step of the n = 20, nu = 30, d = 4 plant is about 4.3 k "
-        "multiply-adds (the 30 × 90 history gain alone is 2.7 k), about 1.7 µs single-threaded, while the "
-        "loop's Python cost per step is about 35 µs, so the ratio is bounded near 20-25. On example C, where "
-        "Python overhead dominates, the same code is above 100×. (With multi-threaded OpenBLAS on this busy "
-        "2-core machine the batch was 15× slower; the run pins BLAS to one thread.)"
-    ),
-    ("One-step QP per step — random", "qpsolvers.solve_qp afresh (osqp)"): (
-        "OSQP's own work dominates both sides of a 30-variable problem. The package's step (~190 µs) is a "
-        "warm-started first pass of ~35 ADMM iterations plus the polish, which factorises the reduced KKT "
-        "system (30 variables + 20 rows) every step; solve_qp afresh (~1.2 ms) adds one set-up factorisation "
-        "and 75 iterations at eps 1e-10. Measured: even with ADMM stopped after ~7 iterations (first pass at "
-        "eps 1) the step is 130 µs, 9.5× below solve_qp — the per-step polish factorisation bounds the ratio. "
-        "On example C (4 variables), where set-up dominates, the target is met."
-    ),
-    ("MPC per step, N = 20 — random", "do-mpc (IPOPT)"): (
-        "The issue's target is for example C, where it is met. From example C to this plant (n = 20, nu = 30: "
-        "1000 decision variables in the sparse QP) do-mpc's IPOPT step grew 6.7× (9.6 → 64 ms in a partial "
-        "run) and the package's sparse MPC step 19× (0.42 → 8.1 ms), nearly all of it OSQP's first pass and "
-        "polish: ADMM's cost grows faster with the problem than IPOPT's Newton steps on do-mpc's problem."
-    ),
-}
-
-
-def known_cause(title: str, row: str) -> str | None:
-    """The recorded explanation of a missed target, if there is one (see :data:`KNOWN_CAUSES`)."""
-    for (case_word, row_name), text in KNOWN_CAUSES.items():
-        if case_word in title and row_name == row:
-            return text
-    return None
-
-
 def findings(case_results: list[CaseResult], profile: bool, log) -> list[str]:
     out: list[str] = []
     for cr in case_results:
@@ -731,9 +689,6 @@ def findings(case_results: list[CaseResult], profile: bool, log) -> list[str]:
             out.append(
                 f"- **{cr.case.title}**: {res.row.name} is {res.ratio:.3g}× {res.row.baseline}, target {t}: missed."
             )
-            cause = known_cause(cr.case.title, res.row.name)
-            if cause:
-                out.append(f"  *Why, and what remains:* {cause}")
             # The package's side of the comparison is the row itself for "within" targets, the baseline otherwise.
             side = res.row.name if t.op == "<=" else res.row.baseline
             if profile and side in by_name and by_name[side].status == "ok":
@@ -801,6 +756,24 @@ INTRO = [
 ]
 
 
+#: A section of the report written by hand (measured explanations of missed targets, each with its date and
+#: commit): when the report is rewritten, the section of the file being replaced is carried over unchanged.
+KEPT_SECTION = "## Known causes of missed targets"
+
+
+def kept_section(path: Path) -> list[str]:
+    """The lines of the hand-written :data:`KEPT_SECTION` of the report at ``path``; none if it has none."""
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except OSError:
+        return []
+    if KEPT_SECTION not in lines:
+        return []
+    start = lines.index(KEPT_SECTION)
+    end = next((i for i in range(start + 1, len(lines)) if lines[i].startswith("## ")), len(lines))
+    return lines[start:end]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="smoke run: short episodes, few repetitions")
@@ -824,7 +797,9 @@ def main(argv: list[str] | None = None) -> int:
         results.append(harness.run_case(case, rounds=rounds, min_block=min_block, budget=budget, log=log))
     found = findings(results, profile=not (args.quick or args.no_profile), log=log)
     tolerances = [(k, v, r) for k, (v, r) in TOLERANCES.items()]
-    text = harness.markdown_report(info, results, quick=args.quick, intro=INTRO, findings=found, tolerances=tolerances)
+    text = harness.markdown_report(
+        info, results, quick=args.quick, intro=INTRO, findings=found, tolerances=tolerances, kept=kept_section(args.out)
+    )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(text, encoding="utf-8")
     log(f"wrote {args.out}")
