@@ -389,7 +389,7 @@ def test_min_norm_osqp_agrees_over_closed_loop_runs(name, y_ref):
     ref = None if y_ref is None else np.ones(plant.ny)
     report = compare_runs(plant, {"qp": OneStepQP(plant, "min-norm", "osqp")}, x0, STEPS, y_ref=ref)
     row = report["qp"]
-    assert row.verdict == AGREES  # default tolerance: ||u_qp - u_law|| <= 1e-7 (issue 3)
+    assert row.verdict == AGREES  # default tolerance: ||u_qp - u_law|| <= 1e-7
     assert row.max_du <= 1e-7 and row.run_max_dy <= 1e-7
     assert row.solver == "osqp" and row.status.startswith("solved") and row.iterations is not None
 
@@ -411,7 +411,7 @@ def test_least_squares_on_example_c_is_not_minimum_norm_not_failed(y_ref):
     report = compare_runs(plant, {"ls": OneStepQP(plant, "least-squares", "osqp")}, x0, STEPS, y_ref=ref)
     row = report["ls"]
     assert row.verdict == NOT_MINIMUM_NORM
-    assert row.max_du_kernel > 1e-3  # a real offset in ker(CB) (DESIGN.md: 0.06 on example C) ...
+    assert row.max_du_kernel > 1e-3  # a real offset in ker(CB) (about 0.06 on example C) ...
     assert row.max_du_range <= 1e-7 and row.max_dy <= 1e-7  # ... with the same y(k+d), the same cost
     assert abs(row.cost_difference) <= TOL["cost"] * max(1.0, row.max_r**2)
 

@@ -209,7 +209,7 @@ def test_compare_writes_the_agreement_report_and_figures(tmp_path):
         rows = {r["controller"]: r for r in csv.DictReader(fh)}
     assert set(rows) == {"qp:osqp", "qp:qpsolvers:daqp", "mpc:5"}  # the law is the reference, not a row
     for name in ("qp:osqp", "qp:qpsolvers:daqp"):
-        assert rows[name]["verdict"] == "agrees" and float(rows[name]["max_du"]) <= 1e-7  # issue 3's requirement
+        assert rows[name]["verdict"] == "agrees" and float(rows[name]["max_du"]) <= 1e-7  # the exact QP's tolerance
     assert rows["mpc:5"]["verdict"] == "disagrees"  # MPC with R_delta > 0 is not the law, and says so
     doc = json.loads((tmp_path / "r.json").read_text())
     assert {r["controller"]: r["result"] for r in doc["rows"]} == {n: "pass" for n in rows}

@@ -5,7 +5,7 @@ For each example of Section V the law runs twice, with ``y_ref = 0`` (Figs.
 (Figs. 1, 3, 5). The paper does not state its non-zero reference; we use
 ``y_ref = REFERENCE_LEVEL * [1, 1, ..., 1]``. By Theorem 1 it is not reached;
 the outputs settle after d steps at its orthogonal projection onto
-``range(C)`` (DESIGN.md §1).
+``range(C)``.
 """
 
 from __future__ import annotations
@@ -53,8 +53,8 @@ class ExampleRun:
 
     ``zero_ref_max_output`` is ``max |y(k)|`` over ``k >= d`` with ``y_ref = 0``
     (the paper: zero). ``projection_error`` is ``max |y(k) - P y_ref|`` over
-    ``k >= d`` with ``P`` the projector onto ``range(CB)`` (DESIGN.md: zero
-    under the theorem conditions), and ``reference_gap`` is
+    ``k >= d`` with ``P`` the projector onto ``range(CB)`` (zero under the
+    theorem conditions), and ``reference_gap`` is
     ``max |y(k) - y_ref|`` there (Theorem 1: not zero).
     """
 

@@ -65,8 +65,8 @@ class AgreementTolerance:
     ----------
     u_atol, u_rtol:
         ``"agrees"`` when ``max ||u - u_law|| <= u_atol + u_rtol max ||u_law||``.
-        Default ``1e-7`` absolute: the requirement of issue 3 for the exact
-        QP formulations (``||u_qp - u_law|| <= 1e-7``).
+        Default ``1e-7`` absolute: what the exact QP formulations must meet
+        (``||u_qp - u_law|| <= 1e-7``).
     range_atol, range_rtol:
         ``du`` counts as lying in ``ker(CB)`` when its part in
         ``range(CB^T)`` is at most this. Default ``1e-7``, the same accuracy
@@ -89,7 +89,7 @@ class AgreementTolerance:
     range_rtol: float = 0.0
     cost_atol: float = 1e-10
     cost_rtol: float = 1e-9
-    reason: str = "issue 3: exact formulations must match the law to ||du|| <= 1e-7"
+    reason: str = "exact formulations must match the law to ||du|| <= 1e-7"
 
     def __post_init__(self) -> None:
         for f in fields(self):
