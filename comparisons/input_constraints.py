@@ -1,4 +1,4 @@
-"""Input bounds three ways: the law with its inputs clipped, the bounded one-step QP, constrained MPC (issue 4).
+"""Input bounds three ways: the law with its inputs clipped, the bounded one-step QP, constrained MPC.
 
 With a box ``|u_i| <= b`` that the law's inputs leave, three controllers are
 run in closed loop:
@@ -9,7 +9,7 @@ run in closed loop:
 - ``MPC``: ``MPC(plant, N=20, Q=I, R=1e-3 I, R_delta=0, u_min=-b, u_max=b)``;
 
 and the unbounded law for reference. Cases: the paper's examples A, B, C with
-y_ref = 0 and with a constant reference, example C with the issue's seeded
+y_ref = 0 and with a constant reference, example C with a seeded
 state disturbance, and a seeded slow random plant. Measured: the largest bound
 violation, the output cost ``sum_{k >= d} ||y - y_ref||^2``, the input energy
 ``sum ||u||^2``, the share of steps with an input at its bound, time per step.

@@ -1,4 +1,4 @@
-"""MPC at horizons N = 1..50 against the perfect control law, in closed loop (issue 4).
+"""MPC at horizons N = 1..50 against the perfect control law, in closed loop.
 
 On the paper's examples A, B, C (from their initial states, y_ref = 0) and on
 one seeded slow random plant, the law and ``MPC(plant, N, Q=I, R=0.1 I,

@@ -1,4 +1,4 @@
-"""Do the one-step QP and the closed-form perfect control law agree, and where not, why? (issue 3)
+"""Do the one-step QP and the closed-form perfect control law agree, and where not, why?
 
 Every formulation of the one-step QP of eq. (12) (``OneStepQP``) is run with
 every solver installed here, in closed loop, on the paper's three examples, a
@@ -96,8 +96,8 @@ def solver_tolerance(solver: str) -> AgreementTolerance:
 
 
 #: What each formulation is expected to give, and why. Rejections are accepted everywhere but in
-#: STRICT: issue 3 expects "the same [agreement] for every other solver that accepts the problem",
-#: so a solver may refuse any formulation, as long as it says so (SolverError) and is listed.
+#: STRICT: agreement is asked of every solver that accepts the problem, so a solver may refuse any
+#: formulation, as long as it says so (SolverError) and is listed.
 EXPECTED: dict[str, Expectation] = {
     "min-norm": Expectation(
         "= law",
@@ -126,7 +126,7 @@ EXPECTED: dict[str, Expectation] = {
 }
 #: (formulation, solver) pairs that must agree, never be rejected, with the reason.
 STRICT: dict[tuple[str, str], str] = {
-    ("min-norm", "osqp"): "issue 3: min-norm with OSQP matches the law over whole closed-loop runs",
+    ("min-norm", "osqp"): "min-norm with OSQP matches the law over whole closed-loop runs",
 }
 
 #: Tikhonov curve: the weights tried.
