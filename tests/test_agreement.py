@@ -33,7 +33,7 @@ from perfect_control.analysis.verdicts import Check, check_table, exit_code
 from perfect_control.errors import InvalidParameterError, InvalidTypeError
 from perfect_control.qp.one_step import OneStepQP
 from perfect_control.solvers import available_solvers
-from perfect_control.solvers.base import SolveRecord
+from perfect_control.solvers.contract import SolveRecord
 
 #: Tolerances of these tests, with the reason for each.
 TOL = {

@@ -8,7 +8,7 @@ import math
 import pytest
 
 from perfect_control._frozen import fast_init
-from perfect_control.solvers.base import SolveRecord
+from perfect_control.solvers.contract import SolveRecord
 
 
 def _record(**changes) -> SolveRecord:

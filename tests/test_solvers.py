@@ -37,23 +37,21 @@ from perfect_control.solvers import (
     OSQP_FIRST_PASS,
     PRIMAL_TOLERANCE,
     available_solvers,
-    base,
+    checks,
+    contract,
     expected_accuracy,
     make_solver,
+    osqp_shim,
     qpsolvers_solver,
 )
-from perfect_control.solvers.base import (
-    CheckedSolver,
-    QPProblem,
-    SolveRecord,
-    curvature,
-    primal_violation,
-    silenced,
-    split_box_rows,
-)
+from perfect_control.solvers.backend import split_box_rows
 from perfect_control.solvers.casadi_solver import _status_text
+from perfect_control.solvers.checker import AnswerChecker
+from perfect_control.solvers.checks import curvature, primal_violation
+from perfect_control.solvers.contract import QPProblem, QPSolver, SolveRecord
 from perfect_control.solvers.exit_codes import DAQP_EXIT_FLAGS, HPIPM_STATUS
 from perfect_control.solvers.qpsolvers_solver import LSQR_BYPASS
+from perfect_control.solvers.silence import silenced
 
 SOLVERS = available_solvers()
 
@@ -262,7 +260,7 @@ def test_an_answer_that_cannot_be_recovered_raises_with_the_attempts_and_the_fai
     q, l, u = stage.vectors(np.concatenate([x0, np.ones(8), [1.0, -1.0, 0.5]]))
     factory_settings = {"eps_abs": 1e-3, "eps_rel": 1e-3, "polishing": False, "eps_prim_inf": 1e-4}
     solver = make_solver("osqp", stage.problem, factory_settings)
-    monkeypatch.setattr(solver, "_refine_on_active_set", lambda z, y: None)
+    monkeypatch.setattr(solver.checker, "refine", lambda z, y: None)
     with pytest.raises(SolverError, match="inaccurate") as info:
         solver.solve(q=q, l=l, u=u)
     record = info.value.record
@@ -346,18 +344,29 @@ def test_silenced_swallows_c_and_python_output(capfd):
 
 
 # ------------------------------------------------------------------ a residual is judged by the error it implies
-class _Fixed(CheckedSolver):
+class _Fixed(QPSolver):
     """An adapter whose 'solver' returns a given point, duals and status: the checks on their own."""
 
+    name = "fixed"
+
     def __init__(self, problem: QPProblem, z, y=None, ok: bool = True, status: str = "solved", dual_residual=None):
-        super().__init__("fixed", problem, PRIMAL_TOLERANCE["default"].value, False)
+        self.checker = AnswerChecker(problem, PRIMAL_TOLERANCE["default"].value, name=self.name)
         self.answer = np.asarray(z, dtype=float), None if y is None else np.asarray(y, dtype=float), ok, status
         self.dual_residual = dual_residual  # the solver's own ||Pz + q + A'y||_inf, as OSQP reports it
 
     def solve(self, q=None, l=None, u=None):
-        self._take_vectors(q, l, u)
+        self.checker.take(q, l, u)
         z, y, ok, status = self.answer
-        return self._finish(z, y, status=status, ok=ok, iterations=3, solve_time=0.0, dual_residual=self.dual_residual)
+        return self.checker.finish(
+            z, y, status=status, ok=ok, iterations=3, solve_time=0.0, dual_residual=self.dual_residual
+        )
+
+    @property
+    def _A_ineq(self):  # the checker's block of inequality rows, as the tests inspect it
+        return self.checker._A_ineq
+
+    def _complementarity(self, z, y, mu):
+        return self.checker._complementarity(z, y, mu)
 
 
 #: Eigenvectors of the ill-conditioned 2 x 2 QP below: weak (curvature 1e-3) and stiff (1e3).
@@ -507,7 +516,7 @@ def test_curvature_is_the_smallest_eigenvalue_of_p_on_the_free_directions(monkey
     assert curvature(singular) == 0.0  # the minimiser is not unique: no error bound
     assert curvature(singular, np.array([[1.0, 0.0, 0.0]])) == pytest.approx(1.0)  # pinned by the row
     assert curvature(singular, np.eye(3)) == math.inf  # no free direction
-    monkeypatch.setattr(base, "CURVATURE_MAX_VARIABLES", 2)
+    monkeypatch.setattr(checks, "CURVATURE_MAX_VARIABLES", 2)
     assert math.isnan(curvature(singular))  # too large: not computed
 
 
@@ -550,7 +559,7 @@ def test_osqp_solved_but_inaccurate_on_an_ill_conditioned_mpc_is_refined_to_the_
 
 def test_absent_bounds_are_clipped_where_osqp_clips_them():
     """The adapter hands OSQP the bounds clipped at BOUND_CLIP, as OSQP's own update clips at OSQP_INFTY."""
-    assert base.BOUND_CLIP == float(osqp.constant("OSQP_INFTY"))
+    assert contract.BOUND_CLIP == float(osqp.constant("OSQP_INFTY"))
 
 
 def test_osqp_runs_a_first_pass_unless_the_caller_chose_the_accuracy():
@@ -605,8 +614,9 @@ def test_the_first_pass_cuts_the_iterations_of_example_c_mpc_with_the_same_input
 
 
 def test_the_public_osqp_path_gives_the_same_answers_and_records(monkeypatch):
-    """Per step the adapter calls the compiled object inside osqp.OSQP; without it (``_ext = None``) it
-    uses OSQP's public update/solve. Both paths: same answers, same records, refinement and errors included."""
+    """Per step the adapter calls the compiled object inside osqp.OSQP (osqp_shim); where the shim's version
+    guard refuses it, OSQP's public update/solve. Both paths: same answers, same records, refinement and
+    errors included."""
     generic = _generic_qp()
     l_inf, u_inf = generic.l.copy(), generic.u.copy()
     l_inf[0] = u_inf[0] = 5.0  # infeasible, as in test_infeasible_constraints_raise_with_a_record
@@ -624,9 +634,12 @@ def test_the_public_osqp_path_gives_the_same_answers_and_records(monkeypatch):
     ]
     statuses = []
     for problem, steps in cases:
-        fast, public = make_solver("osqp", problem), make_solver("osqp", problem)
-        assert fast._ext is not None  # the compiled path is really the one exercised by `fast`
-        monkeypatch.setattr(public, "_ext", None)
+        fast = make_solver("osqp", problem)
+        with monkeypatch.context() as patch:
+            patch.setattr(osqp_shim, "VERSION_SUPPORTED", False)  # the shim's switch: an osqp it does not know
+            public = make_solver("osqp", problem)
+        assert fast._calls.direct  # the compiled path is really the one exercised by `fast`
+        assert not public._calls.direct
         for step in steps:
             outcomes = []
             for solver in (fast, public):

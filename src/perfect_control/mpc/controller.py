@@ -42,7 +42,7 @@ from ..core.inverses import numerical_rank
 from ..core.plant import Plant
 from ..errors import DimensionError, InfeasibleError, InvalidParameterError, NonFiniteError, SolverError
 from ..qp.prediction import PredictionModel
-from ..solvers.base import SolveRecord
+from ..solvers.contract import SolveRecord
 from .problem import (
     FORMULATIONS,
     MPCQP,

@@ -60,7 +60,7 @@ from .._validation import as_matrix, as_nonnegative_float, as_positive_int, as_r
 from ..core.plant import Plant
 from ..errors import DimensionError, InvalidParameterError, NonFiniteError
 from ..qp.prediction import PredictionModel
-from ..solvers.base import QPProblem
+from ..solvers.contract import QPProblem
 
 __all__ = [
     "MPCWeights",

@@ -27,7 +27,7 @@ from ..core._step_inputs import StepInputBuffer
 from ..core.plant import Plant
 from ..errors import InvalidTypeError, SolverError
 from ..solvers import available_solvers, make_solver
-from ..solvers.base import QPSolver, SolveRecord
+from ..solvers.contract import QPSolver, SolveRecord
 from .one_step_problem import DEFAULT_TIKHONOV_EPS, FORMULATIONS, OneStepProblem, ParametricQP, build_one_step_qp
 
 __all__ = ["OneStepQP", "one_step_combinations"]

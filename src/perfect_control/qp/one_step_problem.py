@@ -65,7 +65,7 @@ from .._validation import as_nonnegative_float, as_real_array
 from ..core.inverses import least_squares_left_inverse, rank_factorization
 from ..core.plant import Plant
 from ..errors import DimensionError, InvalidParameterError, InvalidTypeError
-from ..solvers.base import QPProblem
+from ..solvers.contract import QPProblem
 from .prediction import PredictionModel
 
 __all__ = [

@@ -36,7 +36,8 @@ from functools import cache
 import qpsolvers
 
 from ..errors import InvalidParameterError, InvalidTypeError
-from .base import (
+from .casadi_solver import CasadiSolver, casadi_plugins
+from .contract import (
     DEFAULT_DUAL_TOLERANCE,
     DEFAULT_PRIMAL_TOLERANCE,
     QPProblem,
@@ -45,7 +46,6 @@ from .base import (
     SolveRecord,
     Tolerance,
 )
-from .casadi_solver import CasadiSolver, casadi_plugins
 from .osqp_solver import OSQP_DEFAULTS, OSQP_FIRST_PASS, OSQPSolver
 from .qpsolvers_solver import QpsolversSolver
 

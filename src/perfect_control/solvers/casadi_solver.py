@@ -32,9 +32,11 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..errors import SolverError
-from .base import BackendSolver, QPSolution, silenced
+from .backend import BackendSolver
+from .contract import QPSolution
 from .exit_codes import DAQP_EXIT_FLAGS, DAQP_INFEASIBLE, HPIPM_INFEASIBLE, HPIPM_STATUS, exit_text
 from .osqp_solver import OSQP_DEFAULTS
+from .silence import silenced
 
 __all__ = ["CASADI_PLUGINS", "CASADI_DEFAULTS", "CasadiSolver", "casadi_plugins"]
 
@@ -49,8 +51,8 @@ CASADI_DEFAULTS: dict[str, dict[str, Any]] = {
         "warm_start_primal": True,
         "warm_start_dual": True,
     },
-    # qpOASES stops at a stationarity residual of terminationTolerance (default 5e6 eps = 1.1e-9): on the
-    # sparse MPC of example C (curvature 2.6e-3) that is an input error of 4.5e-7; at 1e-13 it is 2e-13.
+    # qpOASES stops at a stationarity residual of terminationTolerance (default 5e6 eps = 1.1e-9), an input
+    # error of about that residual over the curvature of P: too much on a weakly curved MPC; 1e-13 is not.
     "qpoases": {"printLevel": "none", "terminationTolerance": 1e-13},
     "proxqp": {"proxqp": {"eps_abs": 1e-10, "eps_rel": 0.0}, "warm_start_primal": True},
     "daqp": {},
@@ -117,7 +119,7 @@ class CasadiSolver(BackendSolver):
     options:
         Conic options merged over :data:`CASADI_DEFAULTS`.
     primal_tolerance, dual_tolerance, verbose:
-        See :class:`~perfect_control.solvers.base.CheckedSolver`.
+        See :class:`~perfect_control.solvers.backend.BackendSolver`.
     """
 
     family = "casadi"
@@ -154,22 +156,23 @@ class CasadiSolver(BackendSolver):
 
     def solve(self, q=None, l=None, u=None) -> QPSolution:
         """Solve with the given vectors, warm started from the previous solution."""
-        self._take_vectors(q, l, u)
+        checker = self.checker
+        checker.take(q, l, u)
         g = self._general
         lbx, ubx = self._box_bounds()
         args = dict(
             h=self._H,
-            g=self._q,
+            g=checker.q,
             a=self._Ag,
-            lba=self._l[g],
-            uba=self._u[g],
+            lba=checker.l[g],
+            uba=checker.u[g],
             lbx=lbx,
             ubx=ubx,
             x0=self._x0,
             lam_a0=self._lam_a0,
             lam_x0=self._lam_x0,
         )
-        n = self._q.size
+        n = checker.q.size
         t0 = time.perf_counter()
         try:
             with silenced(not self.verbose):
@@ -178,7 +181,8 @@ class CasadiSolver(BackendSolver):
         except RuntimeError as exc:
             elapsed = time.perf_counter() - t0
             status = f"error: {_first_line(exc)}"
-            return self._finish(np.full(n, np.nan), None, status=status, ok=False, iterations=None, solve_time=elapsed)
+            nan = np.full(n, np.nan)
+            return checker.finish(nan, None, status=status, ok=False, iterations=None, solve_time=elapsed)
         elapsed = time.perf_counter() - t0
         z = np.asarray(res["x"].full(), dtype=np.float64).reshape(-1)
         lam_a = np.asarray(res["lam_a"].full()).reshape(-1)
@@ -191,7 +195,7 @@ class CasadiSolver(BackendSolver):
         status, infeasible = _status_text(
             self.plugin, str(stats.get("return_status", "")), str(stats.get("unified_return_status", "")), ok
         )
-        return self._finish(
+        return checker.finish(
             z,
             self._duals(lam_a, lam_x),
             status=status,

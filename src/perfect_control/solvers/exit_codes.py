@@ -13,7 +13,7 @@ from __future__ import annotations
 __all__ = ["DAQP_EXIT_FLAGS", "DAQP_INFEASIBLE", "HPIPM_STATUS", "HPIPM_INFEASIBLE", "exit_text"]
 
 #: DAQP's exit flags (https://darnstrom.github.io/daqp/parameters, "Exit flags"). ``0`` is not one of
-#: them: CasADi 3.8's DAQP plugin leaves it when DAQP did not complete a solve (seen with a singular
+#: them: CasADi 3.8's DAQP plugin leaves it when DAQP did not complete a solve (for instance on a singular
 #: Hessian, which DAQP's set-up refuses).
 DAQP_EXIT_FLAGS: dict[int, str] = {
     2: "soft optimal",

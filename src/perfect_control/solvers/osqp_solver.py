@@ -1,63 +1,62 @@
 """OSQP through its own Python API: set up once, ``update`` q/l/u per step, warm started.
 
-Per step the adapter calls the compiled solver object that ``osqp.OSQP``
-wraps (``update_data_vec``, ``solve``, ``info``, ``solution``) — what
-``OSQP.update``/``OSQP.solve`` call — and falls back to those public methods
-if a future binding lays itself out differently (both paths give the same
-answers and records; the tests force the public one).
+Per step the adapter calls OSQP through :mod:`~perfect_control.solvers.osqp_shim`:
+the compiled solver object that ``osqp.OSQP`` wraps when the installed osqp
+is laid out as expected, its public ``update``/``solve`` otherwise (both
+paths give the same answers and records).
 
 Two passes
     Every solve first runs ADMM at loose tolerances (:data:`OSQP_FIRST_PASS`:
     ``eps_abs = eps_rel = 1e-4``, termination checked every 5 iterations) and
     polishes. When polishing finds the active set the point is exact to
     rounding, however early ADMM stopped; whether it did is decided by the
-    checks of :class:`~perfect_control.solvers.base.CheckedSolver` (primal
+    checks of :class:`~perfect_control.solvers.checker.AnswerChecker` (primal
     violation, stationarity *and* complementarity, judged against the
     curvature), not by OSQP's status. A refused first-pass answer is solved
     again, warm started from where ADMM stopped, at the accurate settings
     (:data:`OSQP_DEFAULTS`), with the recovery steps below; the record's
     status then ends with ``"at the accurate settings, the first pass being
     refused (<the failed check>)"``, and its iterations and time count both
-    passes. On example C's MPC (N = 20, a disturbed closed loop) the first
-    pass takes 38 iterations per step instead of 182, with the same inputs to
-    1e-14. Options that set ``eps_abs`` or ``eps_rel`` (the caller chose the
-    accuracy) or turn polishing off, or ``"first_pass": False``, run one pass.
+    passes. Whenever polishing finds the active set after the early stop,
+    the ADMM iterations up to the accurate tolerances are saved and the
+    answer is the same. Options that set ``eps_abs`` or ``eps_rel`` (the
+    caller chose the accuracy) or turn polishing off, or
+    ``"first_pass": False``, run one pass.
 
 Accurate settings (:data:`OSQP_DEFAULTS`) and why:
 
 - ``eps_abs = eps_rel = 1e-10``: OSQP's defaults (1e-3) are an ADMM stopping
-  rule, not an accuracy; on weakly curved problems (a Tikhonov or MPC input
-  weight of 1e-6) the default answer is off by ~4e-2. The tight values make
-  ADMM stop only near the solution, where polishing can find the active set.
+  rule, not an accuracy; on weakly curved problems (a small Tikhonov or MPC
+  input weight) the default answer is far from the minimiser. The tight
+  values make ADMM stop only near the solution, where polishing can find the
+  active set.
 - ``polishing = True``, ``polish_refine_iter = 10``: polishing solves the
   reduced KKT system of the guessed active set, which makes the answer exact
   to rounding (~1e-15) whenever it succeeds; ten refinement steps remove the
   bias of its ``delta`` regularisation.
 - ``max_iter = 100_000``: tight tolerances need more iterations on badly
-  scaled problems; the small problems here stop after a few dozen.
+  scaled problems.
 - ``check_termination = 25``: OSQP's own default, stated so that the
   accurate pass restores it after the first pass's 5.
 - ``eps_prim_inf = eps_dual_inf = 1e-10``: infeasibility certificates at
-  OSQP's defaults (1e-4) fire falsely on weakly curved problems ("dual
-  infeasible" for Tikhonov with eps = 1e-8).
+  OSQP's defaults (1e-4) fire falsely on weakly curved problems.
 - ``verbose = False``, ``warm_starting = True``.
 
 What OSQP's status does not guarantee, and what the adapter does about it
     *ADMM's accuracy is relative to the curvature.* When polishing fails (its
     guessed active set is wrong) the answer is ADMM's, whose stationarity
-    residual ``~1e-8`` means an error ``~ residual / lambda_min(P)``: 5e-6 on
-    a condensed MPC with ``R = 1e-3``. *OSQP 1.x also accepts a worse
-    polish:* its success test passes a polished point whose primal residual
-    went down while ADMM's dual residual was below 1e-10 — without looking at
-    the polished dual residual (seen: ``dual_res`` 2.3e-11 before, 2.4e-6
-    after, the input off by 8e-4, status "solved"). The checks of
-    :class:`~perfect_control.solvers.base.CheckedSolver` judge the residual
-    against the curvature and refuse such answers. Before raising, the adapter
-    (only then, so an accepted step costs nothing extra)
+    residual means an error ``~ residual / lambda_min(P)``. *OSQP 1.x also
+    accepts a worse polish:* its success test passes a polished point whose
+    primal residual went down while ADMM's dual residual was below its
+    tolerance, without looking at the polished dual residual, so the status
+    can say "solved" while the polished dual residual grew. The checks of
+    :class:`~perfect_control.solvers.checker.AnswerChecker` judge the point,
+    not the status: the residual against the curvature. Before raising, the
+    adapter (only then, so an accepted step costs nothing extra)
 
     1. solves the KKT system of the active set that the answer's duals
        indicate, correcting the set until the point is primal and dual
-       feasible (:meth:`~perfect_control.solvers.base.CheckedSolver._refine_on_active_set`),
+       feasible (:func:`~perfect_control.solvers.kkt.refine_on_active_set`),
        and keeps it if the checks pass (status ``"...; refined on its active set"``);
     2. otherwise re-solves cold (ADMM from zero, which sometimes finds what a
        warm start missed) and, if needed, refines that answer the same way;
@@ -88,9 +87,13 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from .._frozen import fast_init
 from ..errors import InvalidParameterError, SolverError
-from .base import CheckedSolver, QPProblem, QPSolution, SolveRecord, _Assessment, primal_violation, silenced
+from .checker import AnswerChecker, Assessment
+from .checks import primal_violation
+from .contract import QPProblem, QPSolution, QPSolver, SolveRecord
+from .kkt import KKTPoint
+from .osqp_shim import osqp_calls
+from .silence import silenced
 
 __all__ = ["OSQP_DEFAULTS", "OSQP_FIRST_PASS", "OSQPSolver"]
 
@@ -110,10 +113,8 @@ OSQP_DEFAULTS: dict[str, Any] = {
 
 #: What the first pass of every solve overrides in :data:`OSQP_DEFAULTS` (see the module docstring): ADMM
 #: stops early and polishing, verified by the checks, supplies the accuracy; ``check_termination = 5``
-#: (OSQP: 25) so that it stops soon after reaching that (measured on example C's MPC, N = 20: 38
-#: iterations per step instead of 182 at the accurate settings, the same inputs to 1e-14); three
-#: refinement steps of the polish (OSQP's own default) instead of ten: the checks, not the count,
-#: decide whether the point is accurate (seen: the same inputs to 1e-14, a quarter of the polish time).
+#: (OSQP: 25) so that it stops soon after reaching that; three refinement steps of the polish (OSQP's own
+#: default) instead of ten: the checks, not the count, decide whether the point is accurate.
 OSQP_FIRST_PASS: dict[str, Any] = {"eps_abs": 1e-4, "eps_rel": 1e-4, "check_termination": 5, "polish_refine_iter": 3}
 
 _SOLVED = osqp.SolverStatus.OSQP_SOLVED
@@ -132,8 +133,7 @@ _POLISHED = 1
 _REFINE_MAX_VARIABLES = 2000
 
 
-@fast_init
-@dataclass(frozen=True, init=False)
+@dataclass(frozen=True)
 class _Pass:
     """One OSQP run, checked: the point, what happened, and the verdict of the checks."""
 
@@ -144,12 +144,12 @@ class _Pass:
     infeasible: bool
     iterations: int
     objective: float | None
-    assessment: _Assessment
+    assessment: Assessment
     elapsed: float
     raw: dict
 
 
-class OSQPSolver(CheckedSolver):
+class OSQPSolver(QPSolver):
     """A QP solved by OSQP, set up once; :meth:`solve` updates only vectors.
 
     Parameters
@@ -162,12 +162,17 @@ class OSQPSolver(CheckedSolver):
         ``"first_pass"`` (bool, default ``True``; see the module docstring).
     primal_tolerance, dual_tolerance:
         Accepted constraint violation and implied error, see
-        :class:`~perfect_control.solvers.base.CheckedSolver`.
+        :class:`~perfect_control.solvers.checker.AnswerChecker`.
     verbose:
         Let OSQP print its log.
 
     Attributes
     ----------
+    name: the name given to :func:`~perfect_control.solvers.make_solver`.
+    problem: the problem the solver was set up with (its matrices are fixed).
+    primal_tolerance, dual_tolerance: the tolerances of its checks.
+    verbose: whether OSQP may print.
+    checker: the :class:`~perfect_control.solvers.checker.AnswerChecker` that judges each answer.
     settings: the accurate settings (:data:`OSQP_DEFAULTS` and the options).
     first_pass: what the first pass of each solve overrides in them, ``None`` without one.
     """
@@ -182,7 +187,10 @@ class OSQPSolver(CheckedSolver):
         verbose: bool = False,
         name: str = "osqp",
     ) -> None:
-        super().__init__(name, problem, primal_tolerance, verbose, dual_tolerance)
+        self.name = name
+        self.problem = problem
+        self.verbose = bool(verbose)
+        self.checker = checker = AnswerChecker(problem, primal_tolerance, dual_tolerance, name=name)
         options = dict(options or {})
         first_pass = options.pop("first_pass", True)
         if not isinstance(first_pass, bool):
@@ -206,48 +214,51 @@ class OSQPSolver(CheckedSolver):
             with silenced(not verbose):
                 self._osqp.setup(
                     sp.triu(problem.P, format="csc"),
-                    self._q,
+                    checker.q,
                     sp.csc_matrix(problem.A),
-                    self._l,
-                    self._u,
+                    checker.l,
+                    checker.u,
                     **{**settings, **(self.first_pass or {})},
                 )
         except ValueError as exc:  # unknown setting names
             raise InvalidParameterError(f"OSQP refused the options {options!r}: {exc}") from None
         except osqp.OSQPException as exc:  # e.g. a non-convex P
             raise SolverError(f"{name} refused the problem at setup (OSQP error {exc.args}).") from None
-        # The compiled solver behind OSQP's Python class: calling it directly skips the wrapper's
-        # per-call work (constant look-ups, a namespace copy of the info), a third of a step's cost.
-        ext = getattr(self._osqp, "_solver", None)
-        self._ext = ext if all(hasattr(ext, a) for a in ("update_data_vec", "solve", "info", "solution")) else None
+        self._calls = osqp_calls(self._osqp)  # the per-step calls (compiled object or public API)
         n = problem.n_variables
         self._P_pinv = None
         if 0 < n <= _REFINE_MAX_VARIABLES:  # one eigendecomposition: P^+ and, without equality rows, mu
-            w, V = np.linalg.eigh(0.5 * (self._P + self._P.T))
+            P = checker.P
+            w, V = np.linalg.eigh(0.5 * (P + P.T))
             keep = np.abs(w) > n * np.finfo(np.float64).eps * np.abs(w).max(initial=0.0)
             self._P_pinv = (V * np.where(keep, 1.0 / np.where(keep, w, 1.0), 0.0)) @ V.T
-            self._seed_curvature(w)
+            checker.seed_curvature(w)
+
+    @property
+    def primal_tolerance(self) -> float:
+        """The accepted constraint violation, relative to ``max(1, ||Az||_inf)``, that :attr:`checker` applies."""
+        return self.checker.primal_tolerance
+
+    @property
+    def dual_tolerance(self) -> float:
+        """The accepted error of ``z`` implied by the KKT residuals, that :attr:`checker` applies."""
+        return self.checker.dual_tolerance
 
     def solve(self, q=None, l=None, u=None) -> QPSolution:
         """Update the given vectors (OSQP ``update``), solve warm started from the last answer.
 
         First at the first-pass settings; if the checks refuse that answer, again at the accurate ones.
         """
-        self._take_vectors(q, l, u)
-        if q is not None or l is not None or u is not None:
-            ext = self._ext
-            if ext is None:
-                self._osqp.update(q=q, l=l, u=u)
-            else:  # OSQP's update minus its constant look-ups; l, u clipped at BOUND_CLIP = OSQP_INFTY, as it does
-                ext.update_data_vec(
-                    q=q,
-                    l=None if l is None else self._l_clipped,
-                    u=None if u is None else self._u_clipped,
-                )
+        checker = self.checker
+        checker.take(q, l, u)
+        if q is not None or l is not None or u is not None:  # l, u clipped at BOUND_CLIP = OSQP_INFTY, as OSQP does
+            self._calls.update(
+                q=q, l=None if l is None else checker.l_clipped, u=None if u is None else checker.u_clipped
+            )
         x, y, info, elapsed = self._run()
         if info.status_val == _SOLVED and info.status_polish == _POLISHED and self._own_residual:
             t0 = time.perf_counter()
-            estimate = self._quick_accept(x, y, info.prim_res, info.dual_res)
+            estimate = checker.quick_accept(x, y, info.prim_res, info.dual_res)
             if estimate is not None:  # the per-step path: a polished point that the cheap bound accepts
                 record = SolveRecord(
                     self.name,
@@ -286,18 +297,13 @@ class OSQPSolver(CheckedSolver):
 
     def _run(self) -> tuple[np.ndarray, np.ndarray, Any, float]:
         """One OSQP solve from its current state: ``(x, y, info, seconds)``."""
-        ext = self._ext
+        calls = self._calls
         with self._quiet:  # OSQP's polish prints even with verbose=False
             t0 = time.perf_counter()
-            if ext is None:
-                res = self._osqp.solve(raise_error=False)
-            else:
-                ext.solve()
+            calls.solve()
             elapsed = time.perf_counter() - t0
-        if ext is None:  # the public path (a binding laid out differently)
-            return np.array(res.x), np.array(res.y), res.info, elapsed
-        solution = ext.solution
-        return solution.x, solution.y, ext.info, elapsed  # x, y: fresh copies on every access
+        x, y, info = calls.result()
+        return x, y, info, elapsed
 
     def _residuals(self, info) -> tuple[float | None, float | None]:
         """OSQP's ``(dual_res, prim_res)`` when they are the unscaled residuals of the checks, else ``None``."""
@@ -311,16 +317,17 @@ class OSQPSolver(CheckedSolver):
         objective = info.obj_val
         dual_res, violation = self._residuals(info)
         iterations = info.iter
+        checker = self.checker
         if solved and polish == _NO_ACTIVE_SET and self._P_pinv is not None:
-            # OSQP skips polishing when no constraint is active, leaving ADMM's accuracy, ~eps_abs / lambda_min(P):
-            # 1e-4 for a curvature of 1e-6. Finish what polishing would do for an empty active set: one
-            # Newton step on P x = -q (P^+ keeps any ker P component, so a singular P keeps *a* minimiser).
-            refined = x - self._P_pinv @ (self._P @ x + self._q)
-            if primal_violation(self._A, refined, self._l, self._u) <= self.primal_tolerance:
+            # OSQP skips polishing when no constraint is active, leaving ADMM's accuracy, ~eps_abs / lambda_min(P).
+            # Finish what polishing would do for an empty active set: one Newton step on P x = -q (P^+ keeps
+            # any ker P component, so a singular P keeps *a* minimiser).
+            refined = x - self._P_pinv @ (checker.P @ x + checker.q)
+            if primal_violation(checker.A, refined, checker.l, checker.u) <= checker.primal_tolerance:
                 x, status = refined, status[:-1] + ", refined by a Newton step)"
                 objective = dual_res = violation = None  # recomputed from the data for the refined point
         t0 = time.perf_counter()
-        assessment = self._assess(x, y, ok=solved, dual_residual=dual_res, violation=violation, refine=final)
+        assessment = checker.assess(x, y, ok=solved, dual_residual=dual_res, violation=violation, refine=final)
         found = self._adopt(assessment.kkt_point)  # the checks measured x against it: take the exact point
         if found is not None:
             x, y, what, assessment = found
@@ -335,8 +342,8 @@ class OSQPSolver(CheckedSolver):
         )
 
     def _hand_over(self, p: _Pass) -> QPSolution:
-        """The record of a pass, raised as an error or returned (see :meth:`CheckedSolver._finish`)."""
-        return self._finish(
+        """The record of a pass, raised as an error or returned (see :meth:`AnswerChecker.finish`)."""
+        return self.checker.finish(
             p.x,
             p.y,
             status=p.status,
@@ -349,42 +356,43 @@ class OSQPSolver(CheckedSolver):
             assessment=p.assessment,
         )
 
-    def _recover(self, x, y, status: str, iterations: int, assessment):
+    def _recover(self, x, y, status: str, iterations: int, assessment: Assessment):
         """A refused "solved" answer: refine it on its active set, else re-solve cold (and refine that).
 
         Returns ``(x, y, status, iterations, assessment)`` of the first
         answer the checks accept, or of the original answer (with the
         attempts in the status) when none is.
         """
+        checker = self.checker
         if not assessment.refined:  # the checks did not already try (and fail) to find its KKT point
-            found = self._adopt(self._refine_on_active_set(x, y))
+            found = self._adopt(checker.refine(x, y))
             if found is not None:
                 return found[0], found[1], f"{status}; {found[2]}", iterations, found[3]
-        self._osqp.warm_start(x=np.zeros(self._q.size), y=np.zeros(self._l.size))
+        self._osqp.warm_start(x=np.zeros(checker.q.size), y=np.zeros(checker.l.size))
         x_c, y_c, info, _ = self._run()
         iterations += info.iter
         if info.status_val == _SOLVED:
             cold = f"{status}; re-solved cold: {info.status}{_POLISH_TEXT.get(info.status_polish, '')}"
             dual_res, violation = self._residuals(info)
-            checked = self._assess(x_c, y_c, ok=True, dual_residual=dual_res, violation=violation)
+            checked = checker.assess(x_c, y_c, ok=True, dual_residual=dual_res, violation=violation)
             found = self._adopt(checked.kkt_point)
             if found is None and checked.accepted:
                 return x_c, y_c, cold, iterations, checked
             if found is None and not checked.refined:
-                found = self._adopt(self._refine_on_active_set(x_c, y_c))
+                found = self._adopt(checker.refine(x_c, y_c))
             if found is not None:
                 return found[0], found[1], f"{cold}, {found[2]}", iterations, found[3]
         tried = "; neither a refinement on its active set nor a cold re-solve gave an accurate answer"
         return x, y, status + tried, iterations, assessment
 
-    def _adopt(self, point):
-        """``(z, y, what was done, assessment)`` for a KKT point ``(z, y, solves)`` of
-        :meth:`~perfect_control.solvers.base.CheckedSolver._refine_on_active_set` that the checks accept
+    def _adopt(self, point: KKTPoint | None):
+        """``(z, y, what was done, assessment)`` for a KKT point of
+        :func:`~perfect_control.solvers.kkt.refine_on_active_set` that the checks accept
         (it then also warm starts the next solve); ``None`` for no point or a refused one."""
         if point is None:
             return None
         z_r, y_r, solves = point
-        checked = self._assess(z_r, y_r, ok=True)
+        checked = self.checker.assess(z_r, y_r, ok=True)
         if not checked.accepted:
             return None
         self._osqp.warm_start(x=z_r, y=y_r)

@@ -46,9 +46,11 @@ import numpy as np
 import qpsolvers
 import scipy.sparse as sp
 
-from .base import BackendSolver, QPSolution, silenced
+from .backend import BackendSolver
+from .contract import QPSolution
 from .exit_codes import DAQP_EXIT_FLAGS, DAQP_INFEASIBLE, exit_text
 from .osqp_solver import OSQP_DEFAULTS
+from .silence import silenced
 
 __all__ = ["QPSOLVERS_DEFAULTS", "LSQR_BYPASS", "QpsolversSolver"]
 
@@ -56,8 +58,8 @@ __all__ = ["QPSOLVERS_DEFAULTS", "LSQR_BYPASS", "QpsolversSolver"]
 QPSOLVERS_DEFAULTS: dict[str, dict[str, Any]] = {
     "osqp": {**{k: v for k, v in OSQP_DEFAULTS.items() if k not in ("verbose", "warm_starting")}, "raise_error": False},
     "clarabel": {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10, "tol_ktratio": 1e-8},
-    # The duality-gap test too: without it ProxQP stops on the singular bounded least-squares stage with
-    # M u off by 1.6e-6 (example B).
+    # The duality-gap test too: without it ProxQP can stop early on a singular problem (a bounded
+    # least-squares stage).
     "proxqp": {
         "eps_abs": 1e-10,
         "eps_rel": 0.0,
@@ -68,8 +70,8 @@ QPSOLVERS_DEFAULTS: dict[str, dict[str, Any]] = {
     "piqp": {"eps_abs": 1e-10, "eps_rel": 1e-10},
     "highs": {"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10},
     "scs": {"eps_abs": 1e-10, "eps_rel": 1e-10},
-    # DAQP's dual tolerance decides when a constraint leaves the active set; at its default it stops early
-    # on the singular bounded least-squares stage (M u off by 1.6e-6 on example B).
+    # DAQP's dual tolerance decides when a constraint leaves the active set; at its default it can stop
+    # early on a singular problem (a bounded least-squares stage).
     "daqp": {"dual_tol": 1e-14},
     "quadprog": {},
 }
@@ -108,7 +110,7 @@ class QpsolversSolver(BackendSolver):
     options:
         Backend options overriding :data:`QPSOLVERS_DEFAULTS`.
     primal_tolerance, dual_tolerance, verbose:
-        See :class:`~perfect_control.solvers.base.CheckedSolver`.
+        See :class:`~perfect_control.solvers.backend.BackendSolver`.
     """
 
     family = "qpsolvers"
@@ -120,7 +122,8 @@ class QpsolversSolver(BackendSolver):
     def _setup(self, options: dict) -> None:
         self.options = {**QPSOLVERS_DEFAULTS.get(self.backend, {}), **options}
         self._dense = self.backend not in qpsolvers.sparse_solvers
-        self._Pm = self._P if self._dense else sp.csc_matrix(self._P)
+        P = self.checker.P
+        self._Pm = P if self._dense else sp.csc_matrix(P)
         self._Ag = self._A_general.toarray() if self._dense else sp.csc_matrix(self._A_general)
         n = self.problem.n_variables
         self._vacuous = (np.zeros((1, n)) if self._dense else sp.csc_matrix((1, n))), np.ones(1)
@@ -146,16 +149,17 @@ class QpsolversSolver(BackendSolver):
 
     def solve(self, q=None, l=None, u=None) -> QPSolution:
         """Solve the QP with the given vectors by a fresh ``qpsolvers.solve_problem`` call."""
-        self._take_vectors(q, l, u)
-        n = self._q.size
-        G, h, A, b, eq, upper, lower = self._split(self._l, self._u)
+        checker = self.checker
+        checker.take(q, l, u)
+        n = checker.q.size
+        G, h, A, b, eq, upper, lower = self._split(checker.l, checker.u)
         lb = ub = None
         if self._box_rows.size:
             lb, ub = self._box_bounds()
         vacuous = G is None and A is None and lb is None and self.backend in LSQR_BYPASS
         if vacuous:  # make the named backend solve it, not SciPy's LSQR
             G, h = self._vacuous
-        problem = qpsolvers.Problem(self._Pm, self._q, G, h, A, b, lb, ub)
+        problem = qpsolvers.Problem(self._Pm, checker.q, G, h, A, b, lb, ub)
         t0 = time.perf_counter()
         with warnings.catch_warnings(record=True) as caught, silenced(not self.verbose):
             warnings.simplefilter("always")
@@ -172,7 +176,7 @@ class QpsolversSolver(BackendSolver):
         nan = np.full(n, np.nan)
         if error is not None:
             status = f"error: {type(error).__name__}: {error}" + (f" [{notes}]" if notes else "")
-            return self._finish(nan, None, status=status, ok=False, iterations=None, solve_time=elapsed, raw=error)
+            return checker.finish(nan, None, status=status, ok=False, iterations=None, solve_time=elapsed, raw=error)
         status, iterations, infeasible = _status_of(solution)
         found = bool(solution.found) and solution.x is not None
         if "LSQR" in notes:
@@ -183,7 +187,7 @@ class QpsolversSolver(BackendSolver):
             status = f"{status} [{notes}]"
         z = np.array(solution.x, dtype=np.float64).reshape(-1) if solution.x is not None else nan
         dual = self._dual(solution, eq, upper, lower) if found else None
-        return self._finish(
+        return checker.finish(
             z,
             dual,
             status=status,
@@ -199,16 +203,17 @@ class QpsolversSolver(BackendSolver):
         """DAQP's exit flag for the current data, from a direct ``daqp.solve`` (qpsolvers drops it)."""
         import daqp  # present: qpsolvers listed the backend
 
-        H = np.ascontiguousarray(self._P)
-        A = np.ascontiguousarray(self._A) if self._A.size else np.zeros((0, self._q.size))
+        checker = self.checker
+        H = np.ascontiguousarray(checker.P)
+        A = np.ascontiguousarray(checker.A) if checker.A.size else np.zeros((0, checker.q.size))
         big = 1e30  # DAQP's infinity, as qpsolvers passes it
-        upper = np.minimum(self._u, big)
-        lower = np.maximum(self._l, -big)
-        sense = np.where(self._l == self._u, 5, 0).astype(np.intc)
+        upper = np.minimum(checker.u, big)
+        lower = np.maximum(checker.l, -big)
+        sense = np.where(checker.l == checker.u, 5, 0).astype(np.intc)
         opts = {k: v for k, v in self.options.items() if k in ("primal_tol", "dual_tol", "iter_limit", "zero_tol")}
         try:
             with silenced(not self.verbose):
-                flag = int(daqp.solve(H, self._q, A, upper, lower, sense, **opts)[2])
+                flag = int(daqp.solve(H, checker.q, A, upper, lower, sense, **opts)[2])
         except Exception as exc:  # noqa: BLE001 - only a diagnosis; the failure stands either way
             return f"no solution found (DAQP's exit flag could not be read: {exc})", False
         return f"no solution found: DAQP exit flag {flag} ({exit_text(DAQP_EXIT_FLAGS, flag)})", flag == DAQP_INFEASIBLE
@@ -219,7 +224,7 @@ class QpsolversSolver(BackendSolver):
         The multiplier of a vacuous row (``0'z <= 1``, see the module docstring) is not read: that row
         is not one of the problem's.
         """
-        if self._l.size == 0:
+        if self.checker.l.size == 0:
             return np.zeros(0)  # no constraint: stationarity alone is P z + q = 0
         yg = np.zeros(self._general.size)
         try:

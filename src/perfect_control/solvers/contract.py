@@ -1,0 +1,148 @@
+"""The one contract between QP builders and solver adapters.
+
+A problem is held in OSQP's form,
+
+.. math::  \\min_z \\tfrac12 z^T P z + q^T z \\quad \\text{s.t.} \\quad l \\le A z \\le u,
+
+(equality rows have ``l = u``; ``±inf`` marks a missing side). Matrices are
+fixed when a solver is set up; per step only the vectors ``q``, ``l``, ``u``
+change, as in OSQP's ``update``. Every solve returns a :class:`QPSolution`
+carrying a :class:`SolveRecord`; a failed or inaccurate solve raises
+:class:`~perfect_control.errors.SolverError` (or ``InfeasibleError``) with
+that record attached, never a silently wrong ``z``. How an answer is judged
+is the business of :mod:`~perfect_control.solvers.checks`.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+
+__all__ = [
+    "QPProblem",
+    "SolveRecord",
+    "QPSolution",
+    "QPSolver",
+    "Tolerance",
+    "DEFAULT_PRIMAL_TOLERANCE",
+    "DEFAULT_DUAL_TOLERANCE",
+    "BOUND_CLIP",
+]
+
+
+@dataclass(frozen=True)
+class QPProblem:
+    """``min 1/2 z'Pz + q'z  s.t.  l <= A z <= u`` with ``P`` (nz, nz) symmetric PSD, ``A`` (m, nz).
+
+    ``P`` and ``A`` are scipy CSC matrices (upper triangle of ``P`` is what
+    OSQP reads; adapters symmetrise as their solver needs).
+    """
+
+    P: sp.csc_matrix
+    q: np.ndarray
+    A: sp.csc_matrix
+    l: np.ndarray
+    u: np.ndarray
+
+    @property
+    def n_variables(self) -> int:
+        return self.P.shape[0]
+
+    @property
+    def n_constraints(self) -> int:
+        return self.A.shape[0]
+
+
+@dataclass(frozen=True)
+class SolveRecord:
+    """What a solver said about one solve (qpsolvers' ``Solution`` spirit).
+
+    Attributes
+    ----------
+    solver: the solver's name as given to :func:`make_solver`, e.g. ``"osqp"``.
+    status: the solver's own status text (``"solved"``, ``"primal infeasible"``, ...), with what the
+        adapter did beyond the solver (e.g. ``"solved (polish unsuccessful, refined on its active set)"``).
+    success: whether the package accepted the answer.
+    iterations: iteration count, when the solver reports one.
+    objective: ``1/2 z'Pz + q'z`` at the returned point.
+    primal_residual: ``max`` violation of ``l <= A z <= u``.
+    dual_residual: the stationarity residual ``||P z + q + A' y||_inf`` — the solver's own
+        (OSQP's unscaled ``dual_res``) or computed from the returned duals; ``nan`` without duals.
+    solve_time: wall time of the solve call, seconds (refinements and re-solves included).
+    raw: the solver's raw result object, for inspection.
+    error_estimate: the error ``||z - z*||`` the residuals imply through the curvature of ``P``
+        (see :class:`~perfect_control.solvers.checks.AnswerChecker`); ``nan`` when it cannot be
+        bounded (non-unique minimiser, no duals, or a failed solve).
+    rejection: why the package refused the answer, naming each failed check with its numbers
+        (``""`` when accepted).
+    """
+
+    solver: str
+    status: str
+    success: bool
+    iterations: int | None
+    objective: float
+    primal_residual: float
+    dual_residual: float
+    solve_time: float
+    raw: Any = None
+    error_estimate: float = float("nan")
+    rejection: str = ""
+
+
+@dataclass(frozen=True)
+class QPSolution:
+    """A primal solution ``z``, the duals of ``l <= A z <= u`` when known, and the record."""
+
+    z: np.ndarray
+    dual: np.ndarray | None
+    record: SolveRecord
+
+
+class QPSolver(ABC):
+    """A solver set up once for a problem's matrices; :meth:`solve` updates only vectors."""
+
+    name: str
+
+    @abstractmethod
+    def solve(
+        self,
+        q: np.ndarray | None = None,
+        l: np.ndarray | None = None,
+        u: np.ndarray | None = None,
+    ) -> QPSolution:
+        """Solve with the given vectors (``None`` keeps the previous ones); warm started where supported."""
+
+
+@dataclass(frozen=True)
+class Tolerance:
+    """A tolerance kept as data, with the reason it has the value it has."""
+
+    value: float
+    reason: str
+
+
+#: Accepted violation of ``l <= A z <= u``, relative to ``max(1, ||A z||_inf)``.
+DEFAULT_PRIMAL_TOLERANCE = Tolerance(
+    1e-7,
+    "Every solver is run at tolerances of 1e-9 or tighter; a violation above 1e-7 (relative) means the "
+    "returned point is not the solution, whatever the solver's status says.",
+)
+
+
+#: Accepted error of ``z`` implied by the KKT residuals (see :class:`~perfect_control.solvers.checks.AnswerChecker`).
+DEFAULT_DUAL_TOLERANCE = Tolerance(
+    1e-6,
+    "The package requires agreement with an exact active-set solution to 1e-6: an answer whose residuals "
+    "imply an error ||r||/mu above 1e-6 x max(1, ||z||) is refused, whatever the solver's status says (a "
+    "residual small against ||q|| is a large error on a weak curvature mu). Without curvature (singular P) "
+    "the residuals are judged relative to the size of the terms.",
+)
+
+#: Bounds beyond this are absent sides (OSQP's ``OSQP_INFTY``); infinite ones are clipped to it where
+#: arithmetic needs finite numbers.
+BOUND_CLIP = 1e30
