@@ -663,6 +663,53 @@ def test_the_public_osqp_path_gives_the_same_answers_and_records(monkeypatch):
     assert any("primal infeasible" in s for s in statuses)
 
 
+def test_the_osqp_shim_guards_the_compiled_path_by_version_and_layout(monkeypatch):
+    """The compiled object is used only for the osqp major version the shim knows, and only when the object
+    has the calls the adapter makes; otherwise the public OSQP.update/solve."""
+    assert osqp_shim._major("1.1.3") == 1 and osqp_shim._major("2.0.0rc1") == 2 and osqp_shim._major("dev") is None
+    assert osqp_shim.VERSION_SUPPORTED == (osqp_shim._major(osqp.__version__) == osqp_shim.SUPPORTED_MAJOR)
+    problem = _generic_qp()
+    bare = osqp.OSQP()
+    assert isinstance(osqp_shim.osqp_calls(bare), osqp_shim.PublicCalls)  # not set up: no compiled object yet
+    bare.setup(sp.triu(problem.P, format="csc"), problem.q, problem.A, problem.l, problem.u, **OSQP_DEFAULTS)
+    assert isinstance(osqp_shim.osqp_calls(bare), osqp_shim.CompiledCalls)
+    monkeypatch.setattr(osqp_shim, "VERSION_SUPPORTED", False)
+    assert isinstance(osqp_shim.osqp_calls(bare), osqp_shim.PublicCalls)
+
+
+def test_the_osqp_shim_paths_give_identical_solutions():
+    """The two paths of osqp_shim on twin OSQP objects: the same x, y and info after each update and solve."""
+    mpc, vectors = _ill_conditioned_mpc()
+    generic = _generic_qp()
+    cases = [
+        (generic, [(generic.q, generic.l, generic.u), (np.array([2.0, -1.0, 0.5]), None, None)]),
+        (mpc.problem, [vectors() for _ in range(3)]),
+    ]
+    for problem, steps in cases:
+        twins = []
+        for _ in range(2):
+            solver = osqp.OSQP()
+            solver.setup(sp.triu(problem.P, format="csc"), problem.q, problem.A, problem.l, problem.u, **OSQP_DEFAULTS)
+            twins.append(solver)
+        compiled, public = osqp_shim.osqp_calls(twins[0]), osqp_shim.PublicCalls(twins[1])
+        assert compiled.direct and not public.direct
+        for q, l, u in steps:
+            clip = contract.BOUND_CLIP
+            l = None if l is None else np.maximum(l, -clip)
+            u = None if u is None else np.minimum(u, clip)
+            results = []
+            for calls in (compiled, public):
+                calls.update(q=q, l=l, u=u)
+                with silenced():
+                    calls.solve()
+                results.append(calls.result())
+            (x1, y1, info1), (x2, y2, info2) = results
+            np.testing.assert_array_equal(x1, x2)
+            np.testing.assert_array_equal(y1, y2)
+            for field in ("status", "status_val", "status_polish", "iter", "obj_val", "prim_res", "dual_res"):
+                assert getattr(info1, field) == getattr(info2, field), field
+
+
 # ------------------------------------------------------------------ solvers' own reports
 def test_daqp_and_hpipm_exit_codes_are_spelled_out_and_infeasibility_is_certified():
     text, infeasible = _status_text("daqp", "-1", "SOLVER_RET_UNKNOWN", False)
