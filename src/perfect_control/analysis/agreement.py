@@ -57,7 +57,7 @@ Three ways to pose the questions:
   moves the state, and later outputs, even though each step is optimal.
 
 A controller that keeps the record of its latest solve as ``last_record``
-(a :class:`~perfect_control.solvers.base.SolveRecord`, as
+(a :class:`~perfect_control.solvers.contract.SolveRecord`, as
 :class:`~perfect_control.qp.one_step.OneStepQP` and :class:`~perfect_control.mpc.controller.MPC`
 do) has its solver name, statuses and iteration count reported in its row.
 A controller that cannot be built can stand in as :class:`Refused`.

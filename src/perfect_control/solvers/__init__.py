@@ -1,9 +1,9 @@
-"""QP solver adapters behind one contract (:mod:`perfect_control.solvers.base`).
+"""QP solver adapters behind one contract (:mod:`perfect_control.solvers.contract`).
 
 ``make_solver(name, problem)`` sets a solver up once for a problem's matrices;
 ``solver.solve(q, l, u)`` updates only vectors and returns a
-:class:`~perfect_control.solvers.base.QPSolution` with its
-:class:`~perfect_control.solvers.base.SolveRecord`, or raises
+:class:`~perfect_control.solvers.contract.QPSolution` with its
+:class:`~perfect_control.solvers.contract.SolveRecord`, or raises
 :class:`~perfect_control.errors.SolverError` (``InfeasibleError`` for
 infeasible constraints) carrying the record.
 
@@ -21,7 +21,7 @@ Solver names:
 and :data:`DUAL_TOLERANCE` are the accepted constraint violation and the
 accepted error of ``z`` implied by the KKT residuals per solver (beyond them an
 answer raises ``SolverError``; see
-:class:`~perfect_control.solvers.base.CheckedSolver` for how a residual is
+:class:`~perfect_control.solvers.checker.AnswerChecker` for how a residual is
 turned into an error through the curvature of ``P``), and
 :data:`EXPECTED_ACCURACY`
 the accuracy the package expects of each solver on the small, well-scaled
@@ -87,7 +87,7 @@ EXPECTED_ACCURACY: dict[str, Tolerance] = {
     "osqp": Tolerance(
         1e-7,
         "ADMM to eps 1e-4 then polishing, the point checked (else ADMM to eps 1e-10 and polishing): exact to "
-        "rounding when polishing succeeds; the issue's requirement is 1e-7",
+        "rounding when polishing succeeds, which the checks verify",
     ),
     "qpsolvers:osqp": Tolerance(1e-7, _POLISHED + " (same OSQP, solved from scratch)"),
     "casadi:osqp": Tolerance(1e-7, _POLISHED + " (CasADi's bundled OSQP)"),
@@ -153,7 +153,7 @@ def make_solver(name: str, problem: QPProblem, options: dict | None = None, verb
         ``"primal_tolerance"`` and ``"dual_tolerance"`` (floats) are the
         adapter's own: the accepted constraint violation and the accepted
         error implied by the KKT residuals
-        (see :class:`~perfect_control.solvers.base.CheckedSolver`; defaults
+        (see :class:`~perfect_control.solvers.checker.AnswerChecker`; defaults
         :data:`PRIMAL_TOLERANCE`, :data:`DUAL_TOLERANCE`).
     verbose:
         Let the solver print; by default nothing is printed.
