@@ -1,17 +1,39 @@
 """The one place where shapes, dtypes and finiteness of user input are checked.
 
 Everything public validates through these helpers, so that every bad input
-gets the same kind of message: what was expected, what came, how to fix it.
+gets the same kind of message (what was expected, what came, how to fix it)
+and the same mistake raises the same class wherever it is made:
+
+=============================================  ===================================
+mistake                                        class
+=============================================  ===================================
+text, complex, objects, ``bool`` bounds         :class:`InvalidTypeError`
+wrong shape or length                          :class:`DimensionError`
+NaN or inf in an array                         :class:`NonFiniteError`
+NaN in a bound, NaN or inf in a weight         :class:`NonFiniteSettingError`
+                                               (a ``NonFiniteError`` and an
+                                               ``InvalidParameterError``)
+a setting out of range (``lo > hi``, an        :class:`InvalidParameterError`
+infinity on the wrong side, a negative or
+asymmetric weight, ``horizon = 0``)
+solver options that are not a mapping          :class:`InvalidTypeError`
+=============================================  ===================================
+
+The check that an argument is a :class:`~perfect_control.core.plant.Plant`,
+``as_plant``, lives next to ``Plant`` in :mod:`perfect_control.core.plant`,
+not here: ``core/plant.py`` validates its matrices through this module, so
+this module cannot import ``Plant`` without an import circle.
 """
 
 from __future__ import annotations
 
 import numbers
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 
-from .errors import DimensionError, InvalidParameterError, InvalidTypeError, NonFiniteError
+from .errors import DimensionError, InvalidParameterError, InvalidTypeError, NonFiniteError, NonFiniteSettingError
 
 __all__ = [
     "as_real_array",
@@ -20,6 +42,10 @@ __all__ = [
     "as_history",
     "as_positive_int",
     "as_nonnegative_float",
+    "as_bounds",
+    "as_weight",
+    "as_preview",
+    "as_solver_options",
 ]
 
 
@@ -132,3 +158,205 @@ def as_nonnegative_float(value: Any, name: str, *, positive: bool = False) -> fl
     if not np.isfinite(v) or v < 0 or (positive and v == 0):
         raise InvalidParameterError(f"{name} must be a finite number {'>' if positive else '>='} 0, got {value!r}.")
     return v
+
+
+def _first(mask: np.ndarray) -> int:
+    return int(np.flatnonzero(mask)[0])
+
+
+def _is_bool(value: Any) -> bool:
+    """``True``/``False`` or an array of them: a flag, never a bound or a weight."""
+    if isinstance(value, (bool, np.bool_)):
+        return True
+    try:
+        return np.asarray(value).dtype == np.bool_
+    except (ValueError, TypeError):  # ragged lists and the like: as_real_array names the problem
+        return False
+
+
+def _bound(value: Any, name: str, size: int, side: int, per: tuple[str, str] | None) -> np.ndarray:
+    """One side of a bounds pair; ``side`` is -1 for a lower, +1 for an upper bound."""
+    absent, wrong = ("-inf", "+inf") if side < 0 else ("+inf", "-inf")
+    if value is None:
+        return np.full(size, side * np.inf)
+    if _is_bool(value):
+        raise InvalidTypeError(f"{name} must be a number or a vector of length {size}, got {value!r}.")
+    arr = as_real_array(value, name)
+    if arr.ndim == 0:
+        arr = np.full(size, float(arr))
+    elif arr.ndim == 2 and 1 in arr.shape and arr.size == size:
+        arr = arr.reshape(size)  # a column or a row vector
+    if arr.shape != (size,):
+        unit = f"; pass one entry per {per[0]} (length {per[1]} = {size})" if per else ""
+        raise DimensionError(
+            f"{name} must be a scalar or a vector of length {size}, got an array of shape {np.shape(value)}{unit}."
+        )
+    if np.isnan(arr).any():
+        raise NonFiniteSettingError(
+            f"{name} holds NaN at index {_first(np.isnan(arr))}; use {absent} (or None) for an absent side."
+        )
+    if (arr == -side * np.inf).any():
+        raise InvalidParameterError(
+            f"{name}[{_first(arr == -side * np.inf)}] = {wrong} leaves no feasible input: no value can satisfy it. "
+            f"An absent bound is {absent} (or None)."
+        )
+    return np.array(arr, dtype=np.float64)
+
+
+def as_bounds(
+    lo: Any, hi: Any, names: tuple[str, str], size: int, *, per: tuple[str, str] | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Validate a pair of bounds ``lo <= v <= hi`` on a vector of length ``size``.
+
+    Each side is ``None`` (absent), a scalar (every entry) or a vector of
+    length ``size`` (a column or row vector too); ``-inf`` in ``lo`` and
+    ``+inf`` in ``hi`` mark an absent side of one entry. ``names`` are the
+    names of the two arguments, used in messages; ``per`` (e.g.
+    ``("input", "nu")``) says in messages what the entries are.
+
+    Returns read-only float arrays ``(lo, hi)``.
+
+    Raises
+    ------
+    InvalidTypeError
+        A ``bool``, text or other non-numbers.
+    DimensionError
+        A vector of the wrong length.
+    NonFiniteSettingError
+        NaN anywhere.
+    InvalidParameterError
+        ``+inf`` in ``lo`` or ``-inf`` in ``hi`` (no value satisfies it), or ``lo > hi`` anywhere.
+    """
+    name_lo, name_hi = names
+    lo_arr = _bound(lo, name_lo, size, -1, per)
+    hi_arr = _bound(hi, name_hi, size, +1, per)
+    if (lo_arr > hi_arr).any():
+        i = _first(lo_arr > hi_arr)
+        raise InvalidParameterError(
+            f"{name_lo} must not exceed {name_hi}, but {name_lo}[{i}] = {lo_arr[i]} > {name_hi}[{i}] = {hi_arr[i]}. "
+            "Swap them or widen the bound."
+        )
+    lo_arr.setflags(write=False)
+    hi_arr.setflags(write=False)
+    return lo_arr, hi_arr
+
+
+def as_weight(value: Any, name: str, size: int, default: float) -> np.ndarray:
+    """A symmetric positive semidefinite weight matrix (size, size), read-only.
+
+    ``value`` is ``None`` (``default * I``), a scalar ``w`` (``w I``), a
+    vector (the diagonal) or a matrix; it is symmetrised after the check that
+    it is symmetric to rounding.
+
+    Raises
+    ------
+    InvalidTypeError
+        A ``bool``, text or other non-numbers.
+    DimensionError
+        A diagonal of the wrong length or a matrix of the wrong shape.
+    NonFiniteSettingError
+        NaN or inf anywhere.
+    InvalidParameterError
+        A negative scalar or diagonal entry, an asymmetric or an indefinite matrix.
+    """
+    if value is None:
+        W = default * np.eye(size)
+    else:
+        if _is_bool(value):
+            raise InvalidTypeError(f"{name} must be a number, a vector or a matrix of numbers, got {value!r}.")
+        arr = as_real_array(value, name)
+        if not np.isfinite(arr).all():
+            bad = arr[~np.isfinite(arr)].flat[0]
+            raise NonFiniteSettingError(f"{name} must be finite, but it holds {bad}. A weight is a finite number >= 0.")
+        if arr.ndim == 0:
+            if arr < 0:
+                raise InvalidParameterError(f"{name} must be a finite number >= 0, got {value!r}.")
+            W = float(arr) * np.eye(size)
+        elif arr.ndim == 1:
+            if arr.shape != (size,):
+                raise DimensionError(
+                    f"{name} given as a diagonal must have length {size}, got shape {arr.shape}. "
+                    f"Pass a scalar, a vector of length {size} or a ({size}, {size}) matrix."
+                )
+            if (arr < 0).any():
+                raise InvalidParameterError(f"{name} as a diagonal must hold finite numbers >= 0, got {arr}.")
+            W = np.diag(arr)
+        else:
+            W = np.array(as_matrix(arr, name, (size, size)))
+    asym = np.abs(W - W.T).max() if W.size else 0.0
+    scale = max(1.0, np.abs(W).max() if W.size else 0.0)
+    if asym > 1e-12 * scale:
+        raise InvalidParameterError(
+            f"{name} must be symmetric, but max |{name} - {name}^T| = {asym:.3g}. Pass ({name} + {name}.T) / 2."
+        )
+    W = 0.5 * (W + W.T)
+    lam = np.linalg.eigvalsh(W).min() if W.size else 0.0
+    if lam < -1e-12 * scale:
+        raise InvalidParameterError(
+            f"{name} must be positive semidefinite, but its smallest eigenvalue is {lam:.3g}. "
+            "A weight that rewards error or input makes the cost unbounded."
+        )
+    W.setflags(write=False)
+    return W
+
+
+def as_preview(value: Any, name: str, rows: int, cols: int) -> np.ndarray:
+    """A reference preview of shape (rows, cols): row i is the reference i steps ahead.
+
+    ``None`` means zeros; a vector of length ``cols`` (or a (cols, 1) column)
+    is held over all rows; a (T, cols) preview gives its first ``rows`` rows,
+    a shorter one holds its last row. The result may be a read-only view of
+    ``value``.
+
+    Raises
+    ------
+    DimensionError
+        Any other shape.
+    NonFiniteError
+        NaN or inf in the rows used.
+    """
+    if value is None:
+        return np.zeros((rows, cols))
+    arr = as_real_array(value, name)
+    if arr.ndim == 2 and arr.shape == (cols, 1) and cols != 1:
+        arr = arr.reshape(cols)
+    if arr.ndim == 1:
+        if arr.shape != (cols,):
+            raise DimensionError(
+                f"{name} must be a vector of length ny = {cols} ({name}(k+d), held over the horizon) or a "
+                f"preview of shape (T, {cols}) with row i = {name}(k+d+i); got shape {arr.shape}."
+            )
+        out = np.broadcast_to(arr, (rows, cols))
+    elif arr.ndim == 2 and arr.shape[1] == cols and arr.shape[0] >= 1:
+        T = arr.shape[0]
+        out = arr[:rows] if T >= rows else np.vstack([arr, np.broadcast_to(arr[-1], (rows - T, cols))])
+    else:
+        raise DimensionError(
+            f"{name} must be a vector of length {cols} or a preview of shape (T, {cols}) with row i = "
+            f"{name}(k+d+i) (rows beyond N are ignored, a shorter preview holds its last row); "
+            f"got shape {arr.shape}."
+        )
+    if not np.isfinite(out).all():
+        raise NonFiniteError(f"{name} must be finite; it holds NaN or inf.")
+    return out
+
+
+def as_solver_options(options: Any, name: str = "solver_options") -> dict[str, Any]:
+    """Solver options as a new ``dict``: ``None`` (no options) or a mapping with string keys.
+
+    Raises
+    ------
+    InvalidTypeError
+        Anything else (a list of pairs, a string, a mapping with other keys), naming the argument.
+    """
+    if options is None:
+        return {}
+    if not isinstance(options, Mapping):
+        raise InvalidTypeError(
+            f"{name} must be None or a mapping {{option name: value}} such as {{'max_iter': 1000}}, "
+            f"got {type(options).__name__}."
+        )
+    bad = [key for key in options if not isinstance(key, str)]
+    if bad:
+        raise InvalidTypeError(f"{name} must have option names (str) as keys, got the key {bad[0]!r}.")
+    return dict(options)

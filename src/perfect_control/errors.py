@@ -7,6 +7,7 @@ that already catches ``ValueError`` or ``TypeError`` keeps working::
     PerfectControlError
     ├── DimensionError      (also ValueError)  a matrix or vector of the wrong shape
     ├── NonFiniteError      (also ValueError)  NaN or inf where a number is needed
+    │   └── NonFiniteSettingError (also InvalidParameterError) NaN in a bound or weight
     ├── InvalidParameterError (also ValueError) a setting outside its allowed range
     ├── InvalidTypeError    (also TypeError)   an object of the wrong kind
     ├── RankConditionError  (also ValueError)  an inverse that the rank of CB forbids
@@ -24,6 +25,7 @@ __all__ = [
     "PerfectControlError",
     "DimensionError",
     "NonFiniteError",
+    "NonFiniteSettingError",
     "InvalidParameterError",
     "InvalidTypeError",
     "RankConditionError",
@@ -46,6 +48,16 @@ class NonFiniteError(PerfectControlError, ValueError):
 
 class InvalidParameterError(PerfectControlError, ValueError):
     """A scalar setting (delay, tolerance, horizon, bound, ...) is out of range."""
+
+
+class NonFiniteSettingError(NonFiniteError, InvalidParameterError):
+    """A setting (an input, rate or output bound, a cost weight) holds NaN, or a weight an infinity.
+
+    It is both kinds of mistake at once: non-finite input where a number is
+    needed, and a setting outside its allowed range. So it is caught as
+    either :class:`NonFiniteError` or :class:`InvalidParameterError`, and
+    every controller raises this one class for it.
+    """
 
 
 class InvalidTypeError(PerfectControlError, TypeError):

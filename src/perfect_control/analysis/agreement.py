@@ -81,7 +81,7 @@ import numpy as np
 from .._validation import as_positive_int
 from ..core.inverses import numerical_rank, pinv, singular_values
 from ..core.law import PerfectControl
-from ..core.plant import Plant
+from ..core.plant import Plant, as_plant
 from ..core.simulate import simulate
 from ..errors import InvalidParameterError, InvalidTypeError, PerfectControlError, SolverError
 from .report import AgreementReport, AgreementRow
@@ -308,8 +308,7 @@ def _row(
 
 
 def _check_inputs(plant, controllers, reference, tolerance):
-    if not isinstance(plant, Plant):
-        raise InvalidTypeError(f"plant must be a perfect_control.Plant, got {type(plant).__name__}.")
+    as_plant(plant)
     if not isinstance(controllers, Mapping) or not controllers:
         raise InvalidParameterError(
             "controllers must be a non-empty mapping {name: controller}, "

@@ -19,10 +19,10 @@ from __future__ import annotations
 import numpy as np
 
 from .._validation import as_matrix
-from ..errors import InvalidParameterError, InvalidTypeError, RankConditionError
+from ..errors import InvalidParameterError, RankConditionError
 from ._step_inputs import StepInputBuffer
 from .inverses import numerical_rank, pinv
-from .plant import Plant
+from .plant import Plant, as_plant
 
 __all__ = ["PerfectControl"]
 
@@ -52,9 +52,7 @@ class PerfectControl:
     """
 
     def __init__(self, plant: Plant, inverse="pinv", tol: float | None = None) -> None:
-        if not isinstance(plant, Plant):
-            raise InvalidTypeError(f"plant must be a perfect_control.Plant, got {type(plant).__name__}.")
-        self.plant = plant
+        self.plant = plant = as_plant(plant)
         M = plant.CB
         self.inverse = self._choose_inverse(M, inverse, tol)
         self.inverse.setflags(write=False)

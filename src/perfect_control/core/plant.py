@@ -19,7 +19,7 @@ import numpy as np
 from .._validation import as_history, as_matrix, as_positive_int, as_vector
 from ..errors import DimensionError, InvalidParameterError, InvalidTypeError
 
-__all__ = ["Plant"]
+__all__ = ["Plant", "as_plant"]
 
 
 class Plant:
@@ -248,6 +248,22 @@ class Plant:
         from .diagnosis import diagnose
 
         return diagnose(self, tol=tol)
+
+
+def as_plant(value, name: str = "plant") -> Plant:
+    """Return ``value`` if it is a :class:`Plant`; every public entry point checks its plant here.
+
+    It lives here rather than in :mod:`perfect_control._validation` because
+    this module imports that one.
+
+    Raises
+    ------
+    InvalidTypeError
+        ``value`` is not a :class:`Plant`.
+    """
+    if not isinstance(value, Plant):
+        raise InvalidTypeError(f"{name} must be a perfect_control.Plant, got {type(value).__name__}.")
+    return value
 
 
 def _require_discrete_time(sys, kind: str) -> None:

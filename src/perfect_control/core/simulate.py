@@ -20,7 +20,7 @@ import numpy as np
 
 from .._validation import as_positive_int, as_real_array, as_vector
 from ..errors import DimensionError, InvalidTypeError, NonFiniteError
-from .plant import Plant
+from .plant import Plant, as_plant
 
 __all__ = ["Controller", "Trajectory", "simulate", "BatchTrajectory", "simulate_batch"]
 
@@ -171,8 +171,7 @@ def simulate(
     -------
     Trajectory
     """
-    if not isinstance(plant, Plant):
-        raise InvalidTypeError(f"plant must be a perfect_control.Plant, got {type(plant).__name__}.")
+    as_plant(plant)
     if not callable(getattr(controller, "control", None)):
         raise InvalidTypeError(
             f"controller must have a method control(x, u_past, y_ref), got {type(controller).__name__}."
@@ -252,8 +251,7 @@ def simulate_batch(plant: Plant, law: Any, x0s, steps: int, y_ref=None, u_histor
     y_ref: as in :func:`simulate`, shared by all runs (callables are evaluated once per step).
     u_history: ``None``, one history (d-1, nu) for all runs, or (batch, d-1, nu).
     """
-    if not isinstance(plant, Plant):
-        raise InvalidTypeError(f"plant must be a perfect_control.Plant, got {type(plant).__name__}.")
+    as_plant(plant)
     G = getattr(law, "gain", None)
     d, n, nu, ny = plant.delay, plant.n, plant.nu, plant.ny
     width = n + (d - 1) * nu + ny

@@ -27,8 +27,8 @@ import casadi as ca
 import numpy as np
 
 from .._validation import as_positive_int, as_real_array
-from ..core.plant import Plant
-from ..errors import DimensionError, InvalidTypeError, NonFiniteError
+from ..core.plant import Plant, as_plant
+from ..errors import DimensionError, NonFiniteError
 
 __all__ = ["PredictionModel"]
 
@@ -50,9 +50,7 @@ class PredictionModel:
     """
 
     def __init__(self, plant: Plant, horizon: int = 1) -> None:
-        if not isinstance(plant, Plant):
-            raise InvalidTypeError(f"plant must be a perfect_control.Plant, got {type(plant).__name__}.")
-        self.plant = plant
+        self.plant = as_plant(plant)
         self.horizon = as_positive_int(horizon, "horizon")
         self.function = self._build_function()
 
