@@ -14,21 +14,23 @@ deficient, an input that differs from the law by a vector of ``ker CB``.
 
 Everything is set up at construction (QP matrices, solver workspaces); a step
 validates ``x``, ``u_past`` and ``y_ref``, forms ``p = [x; vec(u_past);
-y_ref]``, computes the changed QP vectors with one precomputed matrix–vector
-product each, and calls the solver's ``solve`` (OSQP ``update`` + ``solve``,
-warm started).
+y_ref]``, computes the QP vectors that change with one precomputed
+matrix–vector product (:meth:`~perfect_control.qp.parametric.ParametricQP.updates`),
+and calls the solver's ``solve`` with them (OSQP ``update`` + ``solve``, warm
+started).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from .._validation import as_solver_options
 from ..core._step_inputs import StepInputBuffer
-from ..core.plant import Plant
-from ..errors import InvalidTypeError, SolverError
+from ..core.plant import Plant, as_plant
+from ..errors import SolverError
 from ..solvers import available_solvers, make_solver
 from ..solvers.base import QPSolver, SolveRecord
-from .one_step_problem import DEFAULT_TIKHONOV_EPS, FORMULATIONS, OneStepProblem, ParametricQP, build_one_step_qp
+from .one_step_problem import DEFAULT_TIKHONOV_EPS, FORMULATIONS, OneStepProblem, build_one_step_qp
 
 __all__ = ["OneStepQP", "one_step_combinations"]
 
@@ -37,50 +39,6 @@ def one_step_combinations(solvers: list[str] | None = None) -> list[tuple[str, s
     """Every ``(formulation, solver)`` pair, over :func:`~perfect_control.solvers.available_solvers` by default."""
     names = available_solvers() if solvers is None else list(solvers)
     return [(f, s) for f in FORMULATIONS for s in names]
-
-
-class _StagePlan:
-    """Which QP vectors of a stage change with its parameter, and how to compute them.
-
-    ``None`` means "unchanged, do not pass to the solver"; ``offset is None``
-    means the constant part is zero and is skipped.
-    """
-
-    __slots__ = ("q", "l", "u", "same_lu")
-
-    def __init__(self, stage: ParametricQP) -> None:
-        pr = stage.problem
-        self.q = self._part(pr.q, stage.q_map)
-        self.l = self._part(pr.l, stage.l_map)
-        self.u = self._part(pr.u, stage.u_map)
-        self.same_lu = (
-            self.l is not None
-            and self.u is not None
-            and np.array_equal(stage.l_map, stage.u_map)
-            and np.array_equal(pr.l, pr.u)
-        )
-
-    @staticmethod
-    def _part(offset: np.ndarray, matrix: np.ndarray):
-        if not matrix.any():
-            return None
-        return (np.ascontiguousarray(matrix), None if not offset.any() else np.array(offset))
-
-    @staticmethod
-    def _eval(part, theta):
-        if part is None:
-            return None
-        matrix, offset = part
-        v = matrix @ theta
-        if offset is not None:
-            v += offset
-        return v
-
-    def vectors(self, theta: np.ndarray):
-        q = self._eval(self.q, theta)
-        l = self._eval(self.l, theta)
-        u = l if self.same_lu else self._eval(self.u, theta)
-        return q, l, u
 
 
 class OneStepQP:
@@ -126,9 +84,13 @@ class OneStepQP:
 
     Raises
     ------
-    InvalidParameterError, DimensionError
+    InvalidParameterError, DimensionError, NonFiniteSettingError
         Unknown formulation or solver, or bad bounds (``u_min > u_max``,
-        NaN, wrong length) — at construction.
+        wrong length, NaN) — at construction; see
+        :mod:`perfect_control._validation` for which class each mistake raises.
+    InvalidTypeError
+        ``plant`` is not a :class:`~perfect_control.core.plant.Plant`, or
+        ``solver_options`` is not a mapping.
     SolverError, InfeasibleError
         From :meth:`control`, when a solve fails or is inaccurate; the
         exception carries the record.
@@ -147,16 +109,15 @@ class OneStepQP:
         verbose: bool = False,
         keep_history: bool = True,
     ) -> None:
-        if not isinstance(plant, Plant):
-            raise InvalidTypeError(f"plant must be a perfect_control.Plant, got {type(plant).__name__}.")
-        self.plant = plant
+        self.plant = plant = as_plant(plant)
         self.formulation = formulation
         self.solver_name = solver
+        options = as_solver_options(solver_options)
         self.problem: OneStepProblem = build_one_step_qp(plant, formulation, u_min=u_min, u_max=u_max, eps=eps, tol=tol)
         self.solvers: tuple[QPSolver, ...] = tuple(
-            make_solver(solver, stage.problem, solver_options, verbose) for stage in self.problem.stages
+            make_solver(solver, stage.problem, options, verbose) for stage in self.problem.stages
         )
-        self._plans = tuple(_StagePlan(stage) for stage in self.problem.stages)
+        self._updates = tuple(stage.updates for stage in self.problem.stages)
         self.keep_history = bool(keep_history)
         self.last_records: tuple[SolveRecord, ...] = ()
         self.history: list[tuple[SolveRecord, ...]] = []
@@ -184,7 +145,7 @@ class OneStepQP:
             The solve failed or was inaccurate (``error.record`` says why).
         """
         p = self._inputs.fill(x, u_past, y_ref)  # [x; vec(u_past); y_ref], validated (see _step_inputs)
-        q, l, u = self._plans[0].vectors(p)
+        q, l, u = self._updates[0](p)
         try:
             first = self.solvers[0].solve(q, l, u)
         except SolverError as exc:
@@ -194,7 +155,7 @@ class OneStepQP:
             z = first.z
         else:  # lexicographic: the smallest input with the optimal M u* (u* moved into the box first)
             u_star = np.clip(first.z, self._lo, self._hi)
-            q, l, u = self._plans[1].vectors(u_star)
+            q, l, u = self._updates[1](u_star)
             try:
                 second = self.solvers[1].solve(q, l, u)
             except SolverError as exc:

@@ -55,17 +55,17 @@ stay single QPs with the box added.
 
 from __future__ import annotations
 
-import numbers
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
 
-from .._validation import as_nonnegative_float, as_real_array
+from .._validation import as_bounds, as_nonnegative_float
 from ..core.inverses import least_squares_left_inverse, rank_factorization
-from ..core.plant import Plant
-from ..errors import DimensionError, InvalidParameterError, InvalidTypeError
+from ..core.plant import Plant, as_plant
+from ..errors import InvalidParameterError
 from ..solvers.base import QPProblem
+from .parametric import ParametricQP
 from .prediction import PredictionModel
 
 __all__ = [
@@ -94,42 +94,6 @@ def _frozen(a) -> np.ndarray:
     a = np.array(a, dtype=np.float64)
     a.setflags(write=False)
     return a
-
-
-@dataclass(frozen=True)
-class ParametricQP:
-    """A QP whose vectors are affine in a parameter ``theta``; its matrices are fixed.
-
-    .. math::  q = q_0 + Q_\\theta \\theta, \\quad l = l_0 + L_\\theta \\theta, \\quad u = u_0 + U_\\theta \\theta
-
-    with ``(q_0, l_0, u_0)`` the vectors of :attr:`problem` (the QP at
-    ``theta = 0``).
-
-    Attributes
-    ----------
-    problem:
-        The QP at ``theta = 0``; its ``P`` and ``A`` are the matrices of every step.
-    q_map, l_map, u_map:
-        ``Q_theta``, ``L_theta``, ``U_theta``.
-    parameter:
-        What ``theta`` is, in words.
-    """
-
-    problem: QPProblem
-    q_map: np.ndarray
-    l_map: np.ndarray
-    u_map: np.ndarray
-    parameter: str
-
-    def vectors(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(q, l, u)`` at ``theta`` (no validation: ``theta`` has the right length)."""
-        pr = self.problem
-        return pr.q + self.q_map @ theta, pr.l + self.l_map @ theta, pr.u + self.u_map @ theta
-
-    def at(self, theta: np.ndarray) -> QPProblem:
-        """The full QP at ``theta``, for one-off solves and inspection."""
-        q, l, u = self.vectors(np.asarray(theta, dtype=np.float64))
-        return QPProblem(P=self.problem.P, q=q, A=self.problem.A, l=l, u=u)
 
 
 @dataclass(frozen=True)
@@ -194,47 +158,10 @@ def input_bounds(u_min, u_max, nu: int) -> tuple[np.ndarray, np.ndarray]:
     """Validate input bounds: ``None``, a scalar or a length-``nu`` vector each.
 
     ``-inf`` (for ``u_min``) and ``inf`` (for ``u_max``) mark a missing side;
-    ``None`` means no bound at all.
-
-    Raises
-    ------
-    DimensionError
-        A vector of the wrong length.
-    InvalidParameterError
-        NaN, ``u_min = +inf``, ``u_max = -inf``, or ``u_min > u_max`` anywhere.
+    ``None`` means no bound at all. See :func:`perfect_control._validation.as_bounds`
+    for the errors.
     """
-    out = []
-    for value, name, missing in ((u_min, "u_min", -np.inf), (u_max, "u_max", np.inf)):
-        if value is None:
-            out.append(np.full(nu, missing))
-            continue
-        if isinstance(value, bool):
-            raise InvalidTypeError(f"{name} must be a number or a vector of length nu = {nu}, got {value!r}.")
-        arr = as_real_array(value, name)
-        if arr.ndim == 0 or isinstance(value, numbers.Real):
-            arr = np.full(nu, float(arr))
-        arr = arr.reshape(-1) if arr.ndim == 2 and 1 in arr.shape else arr
-        if arr.shape != (nu,):
-            raise DimensionError(
-                f"{name} must be a scalar or a vector of length nu = {nu}, got an array of shape {np.shape(value)}."
-            )
-        if np.isnan(arr).any():
-            raise InvalidParameterError(
-                f"{name} holds NaN at index {int(np.flatnonzero(np.isnan(arr))[0])}; use {missing} for a missing side."
-            )
-        if (arr == -missing).any():
-            raise InvalidParameterError(
-                f"{name} = {-missing} at index {int(np.flatnonzero(arr == -missing)[0])} leaves no feasible input; "
-                f"use {missing} (or None) for a missing bound."
-            )
-        out.append(np.array(arr, dtype=np.float64))
-    lo, hi = out
-    if (lo > hi).any():
-        i = int(np.flatnonzero(lo > hi)[0])
-        raise InvalidParameterError(
-            f"u_min must not exceed u_max, but u_min[{i}] = {lo[i]} > u_max[{i}] = {hi[i]}. Swap or widen the bounds."
-        )
-    return _frozen(lo), _frozen(hi)
+    return as_bounds(u_min, u_max, ("u_min", "u_max"), nu, per=("input", "nu"))
 
 
 def _problem(P, q, A, l, u) -> QPProblem:
@@ -247,15 +174,11 @@ def _problem(P, q, A, l, u) -> QPProblem:
     )
 
 
-def _stage(P, q_map, A, l0, u0, l_map, u_map, parameter: str) -> ParametricQP:
-    nz = P.shape[0]
-    return ParametricQP(
-        problem=_problem(P, np.zeros(nz), A, l0, u0),
-        q_map=_frozen(q_map),
-        l_map=_frozen(l_map),
-        u_map=_frozen(u_map),
-        parameter=parameter,
-    )
+def _stage(P, q_map, A, bounds, lu_map, parameter: str) -> ParametricQP:
+    """A stage with ``q = q_map theta`` and ``l0 + lu_map theta <= A z <= u0 + lu_map theta``, ``bounds = (l0, u0)``."""
+    l0, u0 = bounds
+    problem = _problem(P, np.zeros(P.shape[0]), A, l0, u0)
+    return ParametricQP.from_maps(problem, q_map, lu_map, lu_map, parameter)
 
 
 def build_one_step_qp(
@@ -295,10 +218,8 @@ def build_one_step_qp(
             raise InvalidParameterError(
                 f"the one-step QP needs a PredictionModel with horizon 1, got horizon {model.horizon}."
             )
-    elif isinstance(plant, Plant):
-        model = PredictionModel(plant, horizon=1)
     else:
-        raise InvalidTypeError(f"plant must be a perfect_control.Plant, got {type(plant).__name__}.")
+        model = PredictionModel(as_plant(plant), horizon=1)
     if formulation not in FORMULATIONS:
         raise InvalidParameterError(f"formulation must be one of {', '.join(FORMULATIONS)}; got {formulation!r}.")
     nu, ny = model.plant.nu, model.plant.ny
@@ -318,7 +239,7 @@ def build_one_step_qp(
 
     def least_squares(hessian: np.ndarray) -> ParametricQP:
         # 1/2 u'(M'M + eps I)u - (M'W p)'u = 1/2 (||Mu - r||^2 + eps ||u||^2) - 1/2 ||r||^2
-        return _stage(hessian, -(M.T @ W), box_A, box_lo, box_hi, zeros_box, zeros_box, "p = [x; vec(u_past); y_ref]")
+        return _stage(hessian, -(M.T @ W), box_A, (box_lo, box_hi), zeros_box, "p = [x; vec(u_past); y_ref]")
 
     def min_norm(E: np.ndarray, E_map: np.ndarray) -> ParametricQP:
         # min 1/2 ||u||^2 s.t. E u = E_map theta (equality rows), box rows after them.
@@ -327,7 +248,7 @@ def build_one_step_qp(
         l0 = np.concatenate([np.zeros(E.shape[0]), box_lo])
         u0 = np.concatenate([np.zeros(E.shape[0]), box_hi])
         parameter = "u* (the stage-1 input)" if bounded else "p = [x; vec(u_past); y_ref]"
-        return _stage(np.eye(nu), np.zeros((nu, E_map.shape[1])), A, l0, u0, eq_map, eq_map, parameter)
+        return _stage(np.eye(nu), np.zeros((nu, E_map.shape[1])), A, (l0, u0), eq_map, parameter)
 
     MtM = M.T @ M
     if formulation == "tikhonov":

@@ -1,0 +1,240 @@
+"""A QP whose vectors are affine in a parameter and whose matrices are fixed.
+
+Every controller of the package solves such a QP at each step: the one-step
+QP stages (parameter ``p = [x; vec(u_past); y_ref]`` or the stage-1 input
+``u*``) and both MPC formulations (parameter ``theta``). In OSQP's form
+``min 1/2 z'Pz + q'z, l <= Az <= u``,
+
+.. math::  [q; l; u] = [q_0; l_0; u_0] + T \\theta
+
+with ``(q_0, l_0, u_0)`` the vectors of the QP at ``theta = 0``. Only the
+entries of ``[q; l; u]`` that depend on ``theta`` are kept, with their rows of
+``T`` (:attr:`ParametricQP.rows`, :attr:`ParametricQP.row_map`).
+
+A step's work is planned once, at construction:
+
+- a vector none of whose entries depends on ``theta`` is not computed
+  (:meth:`ParametricQP.updates` gives ``None`` for it, so a solver keeps it);
+- one matrix-vector product gives every entry that changes;
+- a vector that changes in every entry and is zero at ``theta = 0`` is a
+  slice of that product, with no copy and no addition;
+- an upper-bound row whose map equals that of its lower-bound row takes the
+  lower row's product instead of its own row of it. ``l <= u`` then holds
+  exactly wherever ``l_0 <= u_0`` (rounding is monotone) and an equality row
+  (``l_0 = u_0``) stays one: computed as two rows of a product, ``l`` and
+  ``u`` may round apart by one ulp, which OSQP refuses as ``l > u``, keeping
+  the old vectors;
+- when every row is an equality row, ``u`` is ``l`` itself (one array),
+  which also tells the solver's checks that nothing but equalities changed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import numpy as np
+
+from ..errors import DimensionError
+from ..solvers import QPProblem
+
+__all__ = ["ParametricQP"]
+
+
+def _frozen(a) -> np.ndarray:
+    a = np.ascontiguousarray(a, dtype=np.float64)
+    a.setflags(write=False)
+    return a
+
+
+def _as_index(idx: np.ndarray) -> slice | np.ndarray:
+    """A contiguous ascending index as a slice (a view, not a gather), else the index array itself."""
+    if idx.size and idx[-1] - idx[0] == idx.size - 1 and (idx.size == 1 or (np.diff(idx) == 1).all()):
+        return slice(int(idx[0]), int(idx[-1]) + 1)
+    return idx
+
+
+class _Part:
+    """How one of ``q``, ``l``, ``u`` is made from the product ``w = K theta``.
+
+    ``adds`` are pairs ``(entries of the vector, entries of w)``; no pair
+    means the vector does not depend on ``theta``.
+    """
+
+    __slots__ = ("offset", "adds", "direct", "dense")
+
+    def __init__(self, offset: np.ndarray, adds: list[tuple[slice | np.ndarray, slice | np.ndarray]]) -> None:
+        self.offset = offset
+        self.adds = adds
+        whole = len(adds) == 1 and isinstance(adds[0][0], slice) and adds[0][0] == slice(0, offset.size)
+        #: the vector is ``w[source]`` (+ offset when it is not zero): no copy of the offset needed
+        self.direct = adds[0][1] if whole else None
+        self.dense = whole and offset.any()
+
+    @property
+    def changes(self) -> bool:
+        return bool(self.adds)
+
+    def value(self, w: np.ndarray) -> np.ndarray:
+        """The vector for the product ``w`` (only for a part that changes); a new array or a slice of ``w``."""
+        if self.direct is not None:
+            return w[self.direct] + self.offset if self.dense else w[self.direct]
+        v = self.offset.copy()
+        for entries, source in self.adds:
+            v[entries] += w[source]
+        return v
+
+
+@dataclass(frozen=True, eq=False)
+class ParametricQP:
+    """A QP with fixed ``P``, ``A`` whose ``q``, ``l``, ``u`` are affine in a parameter ``theta``.
+
+    Attributes
+    ----------
+    problem:
+        The QP at ``theta = 0``; its ``P`` and ``A`` are the matrices of every step.
+    rows:
+        The entries of ``[q; l; u]`` that depend on ``theta``, ascending.
+    row_map:
+        Their rows of the map: ``[q; l; u][rows] = base[rows] + row_map @ theta``.
+    parameter:
+        What ``theta`` is, in words.
+
+    Build one from dense maps with :meth:`from_maps`.
+    """
+
+    problem: QPProblem
+    rows: np.ndarray
+    row_map: np.ndarray
+    parameter: str = "theta"
+    _q: _Part = field(init=False, repr=False)
+    _l: _Part = field(init=False, repr=False)
+    _u: _Part = field(init=False, repr=False)
+    _same_lu: bool = field(init=False, repr=False)
+    _product: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        pr = self.problem
+        nz, m = pr.n_variables, pr.n_constraints
+        rows = np.asarray(self.rows, dtype=np.intp).reshape(-1)
+        row_map = np.asarray(self.row_map, dtype=np.float64)
+        if row_map.ndim != 2 or row_map.shape[0] != rows.size:
+            raise DimensionError(f"row_map must have one row per entry of rows ({rows.size}), got {row_map.shape}.")
+        if rows.size and (rows[0] < 0 or rows[-1] >= nz + 2 * m or (np.diff(rows) <= 0).any()):
+            raise DimensionError(f"rows must be ascending distinct entries of [q; l; u] (length {nz + 2 * m}).")
+        rows.setflags(write=False)
+        setattr_ = object.__setattr__
+        setattr_(self, "rows", rows)
+        setattr_(self, "row_map", _frozen(row_map))
+
+        in_q, in_l, in_u = rows < nz, (rows >= nz) & (rows < nz + m), rows >= nz + m
+        rq, rl, ru = rows[in_q], rows[in_l] - nz, rows[in_u] - nz - m
+        Mq, Ml, Mu = row_map[in_q], row_map[in_l], row_map[in_u]
+        # Upper rows with the lower row's map share its product (see the module docstring).
+        at = np.searchsorted(rl, ru)
+        shared = np.zeros(ru.size, dtype=bool)
+        has_l = at < rl.size
+        has_l[has_l] = rl[at[has_l]] == ru[has_l]
+        shared[has_l] = (Mu[has_l] == Ml[at[has_l]]).all(axis=1)
+        own = ~shared
+        product = np.vstack([Mq, Ml, Mu[own]]) if rows.size else np.zeros((0, row_map.shape[1]))
+        setattr_(self, "_product", _frozen(product))
+        a, b = rq.size, rq.size + rl.size
+        c = b + int(own.sum())
+        self_q = _Part(pr.q, [(_as_index(rq), slice(0, a))] if rq.size else [])
+        self_l = _Part(pr.l, [(_as_index(rl), slice(a, b))] if rl.size else [])
+        u_adds = []
+        if shared.any():
+            u_adds.append((_as_index(ru[shared]), _as_index(a + at[shared])))
+        if own.any():
+            u_adds.append((_as_index(ru[own]), slice(b, c)))
+        setattr_(self, "_q", self_q)
+        setattr_(self, "_l", self_l)
+        setattr_(self, "_u", _Part(pr.u, u_adds))
+        same = bool(rl.size) and not own.any() and shared.sum() == rl.size and np.array_equal(pr.l, pr.u)
+        setattr_(self, "_same_lu", same)
+
+    @classmethod
+    def from_maps(
+        cls, problem: QPProblem, q_map: np.ndarray, l_map: np.ndarray, u_map: np.ndarray, parameter: str = "theta"
+    ) -> ParametricQP:
+        """From dense maps: ``q = q_0 + q_map @ theta``, ``l = l_0 + l_map @ theta``, ``u = u_0 + u_map @ theta``."""
+        full = np.vstack([np.asarray(q_map, dtype=np.float64), np.asarray(l_map), np.asarray(u_map)])
+        rows = np.flatnonzero((full != 0).any(axis=1))
+        return cls(problem=problem, rows=rows, row_map=full[rows], parameter=parameter)
+
+    # ------------------------------------------------------------ the data
+    @property
+    def n_parameters(self) -> int:
+        """Length of ``theta``."""
+        return self.row_map.shape[1]
+
+    @cached_property
+    def base(self) -> np.ndarray:
+        """``[q; l; u]`` at ``theta = 0``."""
+        pr = self.problem
+        return _frozen(np.concatenate([pr.q, pr.l, pr.u]))
+
+    def _dense(self, start: int, size: int) -> np.ndarray:
+        out = np.zeros((size, self.n_parameters))
+        sel = (self.rows >= start) & (self.rows < start + size)
+        out[self.rows[sel] - start] = self.row_map[sel]
+        return _frozen(out)
+
+    @cached_property
+    def q_map(self) -> np.ndarray:
+        """``dq/dtheta``, dense."""
+        return self._dense(0, self.problem.n_variables)
+
+    @cached_property
+    def l_map(self) -> np.ndarray:
+        """``dl/dtheta``, dense."""
+        return self._dense(self.problem.n_variables, self.problem.n_constraints)
+
+    @cached_property
+    def u_map(self) -> np.ndarray:
+        """``du/dtheta``, dense."""
+        pr = self.problem
+        return self._dense(pr.n_variables + pr.n_constraints, pr.n_constraints)
+
+    @property
+    def changing(self) -> tuple[bool, bool, bool]:
+        """Whether ``q``, ``l``, ``u`` depend on ``theta`` at all."""
+        return self._q.changes, self._l.changes, self._u.changes
+
+    # ------------------------------------------------------------ per step
+    def updates(self, theta: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+        """``(q, l, u)`` at ``theta`` for a solver's update: ``None`` for a vector that never changes.
+
+        ``u`` is ``l`` itself when every constraint row is an equality. The
+        arrays are new at every call (or slices of a new array); no
+        validation: ``theta`` has length :attr:`n_parameters`.
+        """
+        w = self._product @ theta
+        q = self._q.value(w) if self._q.adds else None
+        l = self._l.value(w) if self._l.adds else None
+        if self._same_lu:
+            return q, l, l
+        return q, l, (self._u.value(w) if self._u.adds else None)
+
+    def vectors(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(q, l, u)`` at ``theta``: three distinct new arrays, free to change in place (no validation)."""
+        w = self._product @ theta
+        q = self._q.value(w) if self._q.adds else self.problem.q.copy()
+        l = self._l.value(w) if self._l.adds else self.problem.l.copy()
+        if self._same_lu:
+            return q, l, l.copy()
+        return q, l, (self._u.value(w) if self._u.adds else self.problem.u.copy())
+
+    def at(self, theta: np.ndarray) -> QPProblem:
+        """The full QP at ``theta``, for one-off solves and inspection."""
+        q, l, u = self.vectors(np.asarray(theta, dtype=np.float64))
+        return QPProblem(P=self.problem.P, q=q, A=self.problem.A, l=l, u=u)
+
+    def __repr__(self) -> str:
+        p = self.problem
+        changing = "".join(name for name, c in zip("qlu", self.changing) if c) or "nothing"
+        return (
+            f"ParametricQP({p.n_variables} variables, {p.n_constraints} constraints, {self.n_parameters} parameters "
+            f"({self.parameter}); {changing} change)"
+        )
