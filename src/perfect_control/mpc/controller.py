@@ -36,11 +36,10 @@ from typing import Any
 
 import numpy as np
 
-from .._frozen import fast_init
-from .._validation import as_positive_int, as_real_array
+from .._validation import as_positive_int, as_preview, as_solver_options
 from ..core.inverses import numerical_rank
-from ..core.plant import Plant
-from ..errors import DimensionError, InfeasibleError, InvalidParameterError, NonFiniteError, SolverError
+from ..core.plant import Plant, as_plant
+from ..errors import InfeasibleError, InvalidParameterError, SolverError
 from ..qp.prediction import PredictionModel
 from ..solvers.base import SolveRecord
 from .problem import (
@@ -63,15 +62,14 @@ DEFAULT_SOFT_WEIGHT = float("inf")
 
 #: Stage 2 of prioritised soft bounds widens the output bounds by ``s* (1 + RELAX_RELATIVE) +
 #: RELAX_ABSOLUTE`` (plus ten times stage 1's constraint residual). Widening by s* alone leaves a
-#: feasible set of zero thickness where a bound is violated, on which OSQP's ADMM stalls (measured:
-#: 100000 iterations on example C from 20 x0); a relative 1e-6 keeps it well posed (measured: median
-#: 25, worst 1e4 iterations) and costs at most a 1e-6 relative excess over the least violation.
+#: feasible set of zero thickness where a bound is violated, on which an ADMM solver such as OSQP
+#: converges very slowly or not at all; a small relative margin gives that set a thickness, so the
+#: problem stays well posed, at the price of at most a 1e-6 relative excess over the least violation.
 RELAX_RELATIVE = 1e-6
 RELAX_ABSOLUTE = 1e-9
 
 
-@fast_init
-@dataclass(frozen=True, eq=False, init=False)
+@dataclass(frozen=True, eq=False)
 class MPCPlan:
     """One MPC solve: the planned inputs, the predicted outputs and the solver's record.
 
@@ -154,9 +152,9 @@ def choose_formulation(plant: Plant, horizon: int, weights: MPCWeights, bounds: 
     ``[P A'; A -rho^-1 I]``, that is with ``nnz(P) + nnz(A)``. The sparse QP is
     built first (cheap); the condensed Hessian is dense, ``(N nu)^2``
     non-zeros, so when that count alone exceeds the sparse total the
-    condensed QP is not even built. Measured on the paper's example C
-    (n = 2, nu = 4) the rule picks condensed for N <= 2 and sparse from
-    N = 5 on; on a 12-state plant condensed up to N = 20.
+    condensed QP is not even built. The condensed QP wins for short
+    horizons and for plants with many states and few inputs; the sparse one
+    for long horizons.
 
     Returns the chosen name and its QP (the variant of :func:`default_variant`).
     """
@@ -206,9 +204,9 @@ class MPC:
         QP with the exact penalty ``rho (s + s^2)``, which returns the hard
         solution only when ``rho`` exceeds the largest multiplier of the
         output constraints and trades violation against cost otherwise. A
-        large finite ``rho`` (1e4 on the paper's example C with R = 1e-3)
-        makes OSQP stall: its stopping tolerances are relative to the size of
-        the cost's gradient, and the small input weights drown in it.
+        ``rho`` large against the other weights can make OSQP stall: its
+        stopping tolerances are relative to the size of the cost's gradient,
+        and the small input weights drown in it.
     formulation:
         ``"condensed"``, ``"sparse"`` or ``"auto"`` (see :func:`choose_formulation`).
     solver:
@@ -223,8 +221,12 @@ class MPC:
 
     Raises
     ------
-    InvalidParameterError, DimensionError, NonFiniteError
-        On bad weights or bounds, and when the cost's Hessian in ``U`` is
+    InvalidTypeError
+        ``plant`` is not a :class:`~perfect_control.core.plant.Plant`, or
+        ``solver_options`` is not a mapping.
+    InvalidParameterError, DimensionError, NonFiniteSettingError
+        On bad weights or bounds (see :mod:`perfect_control._validation` for
+        which class each mistake raises), and when the cost's Hessian in ``U`` is
         singular (``R`` and ``R_delta`` singular and ``Gamma`` rank deficient):
         the minimiser would not be unique and different solvers would return
         different inputs. Add a small ``R`` or ``R_delta``, or use
@@ -270,12 +272,21 @@ class MPC:
     ) -> None:
         from ..solvers import make_solver  # looked up at call time: CasADi and the solvers load lazily
 
-        if not isinstance(plant, Plant):
-            raise InvalidParameterError(f"plant must be a perfect_control.Plant, got {type(plant).__name__}.")
-        self.plant = plant
+        self.plant = plant = as_plant(plant)
         self.horizon = N = as_positive_int(horizon, "horizon")
+        options = as_solver_options(solver_options)
         self.weights = mpc_weights(plant, Q, R, R_delta)
-        self.bounds = mpc_bounds(plant, u_min, u_max, du_min, du_max, y_min, y_max, output_constraints, soft_weight)
+        self.bounds = mpc_bounds(
+            plant,
+            u_min=u_min,
+            u_max=u_max,
+            du_min=du_min,
+            du_max=du_max,
+            y_min=y_min,
+            y_max=y_max,
+            output_constraints=output_constraints,
+            soft_weight=soft_weight,
+        )
         self._prediction: PredictionModel | None = None
         self._check_unique_minimiser()
         w, b = self.weights, self.bounds
@@ -288,7 +299,7 @@ class MPC:
         else:
             raise InvalidParameterError(f"formulation must be 'auto' or one of {FORMULATIONS}, got {formulation!r}.")
         self.solver_name = solver
-        self.solver = make_solver(solver, self.qp.problem, options=solver_options, verbose=verbose)
+        self.solver = make_solver(solver, self.qp.problem, options=options, verbose=verbose)
         self.violation_qp: MPCQP | None = None
         self.violation_solver = None
         if b.output_constraints == "soft" and b.bounded_outputs.size and default_variant(b) == "hard":
@@ -296,7 +307,7 @@ class MPC:
                 self.violation_qp = condensed_qp(self._model(), w, b, "violation")
             else:
                 self.violation_qp = sparse_qp(plant, N, w, b, "violation")
-            self.violation_solver = make_solver(solver, self.violation_qp.problem, solver_options, verbose)
+            self.violation_solver = make_solver(solver, self.violation_qp.problem, options, verbose)
         self.last_plan: MPCPlan | None = None
         self._last_record: SolveRecord | None = None
         self._u_last = np.zeros(plant.nu)
@@ -352,31 +363,9 @@ class MPC:
     # ------------------------------------------------------------ per step
     def _reference(self, y_ref) -> np.ndarray:
         """``None`` -> zeros; a vector -> held over the horizon; a (T, ny) preview -> first N rows, last held."""
-        N, ny = self.horizon, self.plant.ny
         if y_ref is None:
             return self._zero_ref
-        arr = as_real_array(y_ref, "y_ref")
-        if arr.ndim == 2 and arr.shape == (ny, 1) and ny != 1:
-            arr = arr.reshape(ny)
-        if arr.ndim == 1:
-            if arr.shape != (ny,):
-                raise DimensionError(
-                    f"y_ref must be a vector of length ny = {ny} (y_ref(k+d), held over the horizon) or a "
-                    f"preview of shape (T, {ny}) with row i = y_ref(k+d+i); got shape {arr.shape}."
-                )
-            out = np.broadcast_to(arr, (N, ny))
-        elif arr.ndim == 2 and arr.shape[1] == ny and arr.shape[0] >= 1:
-            T = arr.shape[0]
-            out = arr[:N] if T >= N else np.vstack([arr, np.broadcast_to(arr[-1], (N - T, ny))])
-        else:
-            raise DimensionError(
-                f"y_ref must be a vector of length {ny} or a preview of shape (T, {ny}) with row i = "
-                f"y_ref(k+d+i) (rows beyond N are ignored, a shorter preview holds its last row); "
-                f"got shape {arr.shape}."
-            )
-        if not np.isfinite(out).all():
-            raise NonFiniteError("y_ref must be finite; it holds NaN or inf.")
-        return out
+        return as_preview(y_ref, "y_ref", self.horizon, self.plant.ny)
 
     def _previous_input(self, u_past: np.ndarray, u_prev) -> np.ndarray:
         if self.plant.delay > 1:
@@ -423,14 +412,14 @@ class MPC:
         first = None
         try:
             if self.violation_qp is not None:  # prioritised soft bounds: least violation first
-                first = self.violation_solver.solve(*self.violation_qp.vectors(theta))
+                first = self.violation_solver.solve(*self.violation_qp.updates(theta))
                 s_star = np.maximum(self.violation_qp.slacks(first.z), 0.0)
-                q, lo, hi = qp.vectors(theta)
+                q, lo, hi = qp.vectors(theta)  # new arrays, widened in place
                 qp.relaxed(
                     lo, hi, s_star * (1.0 + RELAX_RELATIVE) + (RELAX_ABSOLUTE + 10.0 * first.record.primal_residual)
                 )
             else:
-                q, lo, hi = qp.vectors(theta)
+                q, lo, hi = qp.updates(theta)  # None for a vector that never changes: the solver keeps it
             sol = self.solver.solve(q=q, l=lo, u=hi)
         except SolverError as exc:
             self._last_record = exc.record

@@ -49,18 +49,19 @@ With ``1/2 z'Pz + q'z`` the objective equals ``J`` up to a constant of ``theta``
 
 from __future__ import annotations
 
-import numbers
 from dataclasses import dataclass
-from typing import Any
+from functools import cached_property
 
 import numpy as np
 import scipy.sparse as sp
 
-from .._validation import as_matrix, as_nonnegative_float, as_positive_int, as_real_array
-from ..core.plant import Plant
-from ..errors import DimensionError, InvalidParameterError, NonFiniteError
+from .._validation import as_positive_int
+from ..core.plant import Plant, as_plant
+from ..errors import InvalidParameterError
+from ..qp.parametric import ParametricQP
 from ..qp.prediction import PredictionModel
 from ..solvers.base import QPProblem
+from .settings import MPCBounds, MPCWeights, mpc_bounds, mpc_weights
 
 __all__ = [
     "MPCWeights",
@@ -77,207 +78,54 @@ __all__ = [
 ]
 
 FORMULATIONS = ("condensed", "sparse")
-OUTPUT_CONSTRAINT_KINDS = ("soft", "hard")
 VARIANTS = ("hard", "penalty", "violation")
+_THETA = "theta = [x; vec(u_past); vec(Y_ref); u(k-1)]"
 
 
-# --------------------------------------------------------------------------- weights
+# --------------------------------------------------------------------------- layout of theta
 @dataclass(frozen=True)
-class MPCWeights:
-    """The weights of the MPC cost as symmetric PSD matrices.
+class _Layout:
+    """The sizes of an MPC QP over N steps and where the step data sit in ``theta``."""
 
-    ``Q`` (ny, ny) on the output error, ``R`` (nu, nu) on the input and
-    ``R_delta`` (nu, nu) on the input rate ``u(k+i) - u(k+i-1)``.
-    """
+    N: int
+    n: int
+    nu: int
+    ny: int
+    d: int
 
-    Q: np.ndarray
-    R: np.ndarray
-    R_delta: np.ndarray
-
-
-def _weight(value: Any, name: str, size: int, default: float) -> np.ndarray:
-    """A weight given as ``None`` (``default * I``), a scalar, a diagonal (size,) or a matrix (size, size)."""
-    if value is None:
-        W = default * np.eye(size)
-    elif isinstance(value, numbers.Real) and not isinstance(value, bool):
-        W = as_nonnegative_float(value, name) * np.eye(size)
-    else:
-        arr = as_real_array(value, name)
-        if arr.ndim == 1:
-            if arr.shape != (size,):
-                raise DimensionError(
-                    f"{name} given as a diagonal must have length {size}, got shape {arr.shape}. "
-                    f"Pass a scalar, a vector of length {size} or a ({size}, {size}) matrix."
-                )
-            if not np.isfinite(arr).all() or (arr < 0).any():
-                raise InvalidParameterError(f"{name} as a diagonal must hold finite numbers >= 0, got {arr}.")
-            W = np.diag(arr)
-        else:
-            W = np.array(as_matrix(arr, name, (size, size)))
-    asym = np.abs(W - W.T).max() if W.size else 0.0
-    scale = max(1.0, np.abs(W).max() if W.size else 0.0)
-    if asym > 1e-12 * scale:
-        raise InvalidParameterError(
-            f"{name} must be symmetric, but max |{name} - {name}^T| = {asym:.3g}. Pass ({name} + {name}.T) / 2."
-        )
-    W = 0.5 * (W + W.T)
-    lam = np.linalg.eigvalsh(W).min() if W.size else 0.0
-    if lam < -1e-12 * scale:
-        raise InvalidParameterError(
-            f"{name} must be positive semidefinite, but its smallest eigenvalue is {lam:.3g}. "
-            "A weight that rewards error or input makes the cost unbounded."
-        )
-    W.setflags(write=False)
-    return W
-
-
-def mpc_weights(plant: Plant, Q=None, R=None, R_delta=None) -> MPCWeights:
-    """Validate the weights. Defaults as in MATLAB's MPC toolbox: ``Q = I``, ``R = 0``, ``R_delta = 0.1 I``.
-
-    Each weight may be a scalar ``w`` (meaning ``w I``), a vector (the
-    diagonal) or a symmetric PSD matrix. Bad values raise
-    :class:`~perfect_control.errors.InvalidParameterError` or
-    :class:`~perfect_control.errors.DimensionError`.
-    """
-    return MPCWeights(
-        Q=_weight(Q, "Q", plant.ny, 1.0),
-        R=_weight(R, "R", plant.nu, 0.0),
-        R_delta=_weight(R_delta, "R_delta", plant.nu, 0.1),
-    )
-
-
-# --------------------------------------------------------------------------- bounds
-@dataclass(frozen=True)
-class MPCBounds:
-    """Validated bounds, ``-inf`` / ``+inf`` where a side is absent.
-
-    Attributes
-    ----------
-    u_min, u_max, du_min, du_max: (nu,)
-        Hard input and input-rate bounds.
-    y_min, y_max: (ny,)
-        Output bounds, applied to ``y(k+d), ..., y(k+d+N-1)``.
-    output_constraints:
-        ``"soft"`` (slack variables with penalty ``soft_weight``) or ``"hard"``.
-    soft_weight:
-        The exact-penalty weight ``rho`` of the slacks, cost ``rho (s + s^2)``.
-    """
-
-    u_min: np.ndarray
-    u_max: np.ndarray
-    du_min: np.ndarray
-    du_max: np.ndarray
-    y_min: np.ndarray
-    y_max: np.ndarray
-    output_constraints: str
-    soft_weight: float
+    @classmethod
+    def of(cls, plant: Plant, horizon: int) -> _Layout:
+        return cls(N=horizon, n=plant.n, nu=plant.nu, ny=plant.ny, d=plant.delay)
 
     @property
-    def bounded_inputs(self) -> np.ndarray:
-        """Indices of inputs with a finite bound on either side."""
-        return np.flatnonzero(np.isfinite(self.u_min) | np.isfinite(self.u_max))
+    def nU(self) -> int:
+        """Number of planned inputs, ``N nu``."""
+        return self.N * self.nu
+
+    @cached_property
+    def slices(self) -> tuple[slice, slice, slice, slice]:
+        """Slices of ``x``, ``vec(u_past)``, ``vec(Y_ref)`` and ``u(k-1)`` in ``theta``."""
+        a = self.n
+        b = a + (self.d - 1) * self.nu
+        c = b + self.N * self.ny
+        return slice(0, a), slice(a, b), slice(b, c), slice(c, c + self.nu)
 
     @property
-    def rate_bounded_inputs(self) -> np.ndarray:
-        """Indices of inputs with a finite rate bound on either side."""
-        return np.flatnonzero(np.isfinite(self.du_min) | np.isfinite(self.du_max))
-
-    @property
-    def bounded_outputs(self) -> np.ndarray:
-        """Indices of outputs with a finite bound on either side."""
-        return np.flatnonzero(np.isfinite(self.y_min) | np.isfinite(self.y_max))
-
-
-def _bound(value: Any, name: str, size: int, side: int) -> np.ndarray:
-    """A bound vector: ``None`` = absent, a scalar (all entries) or a vector; ``side`` -1 (min) or +1 (max)."""
-    absent = side * np.inf
-    if value is None:
-        return np.full(size, absent)
-    arr = as_real_array(value, name)
-    if arr.ndim == 0:
-        arr = np.full(size, float(arr))
-    elif arr.ndim == 2 and 1 in arr.shape and arr.size == size:
-        arr = arr.reshape(size)
-    if arr.shape != (size,):
-        raise DimensionError(
-            f"{name} must be a scalar or a vector of length {size}, got an array of shape {arr.shape}."
-        )
-    if np.isnan(arr).any():
-        raise NonFiniteError(f"{name} holds NaN; use {'-' if side < 0 else '+'}inf (or None) for an absent bound.")
-    if (arr == -absent).any():
-        raise InvalidParameterError(
-            f"{name} holds {'+' if side < 0 else '-'}inf, which no value can satisfy; "
-            f"an absent bound is {'-' if side < 0 else '+'}inf."
-        )
-    return arr.astype(np.float64)
-
-
-def _bound_pair(lo, hi, name_lo: str, name_hi: str, size: int) -> tuple[np.ndarray, np.ndarray]:
-    lo = _bound(lo, name_lo, size, -1)
-    hi = _bound(hi, name_hi, size, +1)
-    bad = np.flatnonzero(lo > hi)
-    if bad.size:
-        i = int(bad[0])
-        raise InvalidParameterError(
-            f"{name_lo} must not exceed {name_hi}, but entry {i} has {name_lo} = {lo[i]} > {name_hi} = {hi[i]}. "
-            "Swap them or widen the bound."
-        )
-    for a in (lo, hi):
-        a.setflags(write=False)
-    return lo, hi
-
-
-def _soft_weight(value: Any) -> float:
-    """``rho > 0``, or ``inf`` for prioritised soft bounds (violation first, then the cost)."""
-    if isinstance(value, numbers.Real) and not isinstance(value, bool) and value == np.inf:
-        return float("inf")
-    return as_nonnegative_float(value, "soft_weight", positive=True)
-
-
-def mpc_bounds(
-    plant: Plant,
-    u_min=None,
-    u_max=None,
-    du_min=None,
-    du_max=None,
-    y_min=None,
-    y_max=None,
-    output_constraints: str = "soft",
-    soft_weight: float = np.inf,
-) -> MPCBounds:
-    """Validate the bounds: scalars or vectors, ``None`` or ``∓inf`` for an absent side.
-
-    ``min > max``, wrong lengths, NaN, or an infinity on the wrong side raise
-    errors of the family at once, not at the first solve.
-    """
-    if output_constraints not in OUTPUT_CONSTRAINT_KINDS:
-        raise InvalidParameterError(
-            f"output_constraints must be one of {OUTPUT_CONSTRAINT_KINDS}, got {output_constraints!r}."
-        )
-    u_lo, u_hi = _bound_pair(u_min, u_max, "u_min", "u_max", plant.nu)
-    du_lo, du_hi = _bound_pair(du_min, du_max, "du_min", "du_max", plant.nu)
-    y_lo, y_hi = _bound_pair(y_min, y_max, "y_min", "y_max", plant.ny)
-    return MPCBounds(
-        u_min=u_lo,
-        u_max=u_hi,
-        du_min=du_lo,
-        du_max=du_hi,
-        y_min=y_lo,
-        y_max=y_hi,
-        output_constraints=output_constraints,
-        soft_weight=_soft_weight(soft_weight),
-    )
+    def n_theta(self) -> int:
+        """Length of ``theta = [x; vec(u_past); vec(Y_ref); u(k-1)]``."""
+        return self.slices[3].stop
 
 
 # --------------------------------------------------------------------------- the QP
 @dataclass(frozen=True, eq=False)
 class MPCQP:
-    """An MPC problem in OSQP form and the affine maps from the step data ``theta`` to ``q, l, u``.
+    """An MPC problem in OSQP form: a :class:`~perfect_control.qp.parametric.ParametricQP` in ``theta``
+    and the MPC's layout of ``theta``, ``z`` and the predicted outputs.
 
     Attributes
     ----------
-    problem:
-        The :class:`QPProblem`; its ``q, l, u`` are the values at ``theta = 0``.
+    parametric:
+        The QP and the affine maps from the step data ``theta`` to ``q, l, u``.
     formulation:
         ``"condensed"`` or ``"sparse"``.
     horizon, nu, ny, n, delay:
@@ -297,7 +145,7 @@ class MPCQP:
         (time-major, ``y(k+d)`` first).
     """
 
-    problem: QPProblem
+    parametric: ParametricQP
     formulation: str
     horizon: int
     nu: int
@@ -309,25 +157,43 @@ class MPCQP:
     output_block: slice
     output_theta: np.ndarray
     output_z: sp.csr_matrix
-    rows: np.ndarray  # entries of [q; l; u] that depend on theta
-    row_map: np.ndarray  # (len(rows), n_theta)
-    base: np.ndarray  # [q; l; u] at theta = 0
+
+    # ------------------------------------------------------------ the QP data
+    @property
+    def problem(self) -> QPProblem:
+        """The :class:`QPProblem`; its ``q, l, u`` are the values at ``theta = 0``."""
+        return self.parametric.problem
+
+    @property
+    def rows(self) -> np.ndarray:
+        """Entries of ``[q; l; u]`` that depend on ``theta``."""
+        return self.parametric.rows
+
+    @property
+    def row_map(self) -> np.ndarray:
+        """Their map, ``(len(rows), n_theta)``."""
+        return self.parametric.row_map
+
+    @property
+    def base(self) -> np.ndarray:
+        """``[q; l; u]`` at ``theta = 0``."""
+        return self.parametric.base
 
     # ------------------------------------------------------------ layout of theta
     @property
     def n_theta(self) -> int:
         """Length of ``theta = [x; vec(u_past); vec(Y_ref); u(k-1)]``."""
-        return self.n + (self.delay - 1) * self.nu + self.horizon * self.ny + self.nu
+        return self.theta_slices[3].stop
 
-    @property
+    @cached_property
     def theta_slices(self) -> tuple[slice, slice, slice, slice]:
         """Slices of ``x``, ``vec(u_past)``, ``vec(Y_ref)`` and ``u(k-1)`` in ``theta``."""
-        return _theta_slices(self.n, self.nu, self.ny, self.delay, self.horizon)
+        return _Layout(self.horizon, self.n, self.nu, self.ny, self.delay).slices
 
     def theta(self, x, u_past, y_ref, u_prev) -> np.ndarray:
         """Stack the step data (already validated arrays) into ``theta``."""
         sx, sp_, sr, su = self.theta_slices
-        t = np.empty(self.n_theta)
+        t = np.empty(su.stop)
         t[sx] = x
         t[sp_] = np.reshape(u_past, -1)
         t[sr] = np.reshape(y_ref, -1)
@@ -336,15 +202,13 @@ class MPCQP:
 
     # ------------------------------------------------------------ per step
     def vectors(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(q, l, u)`` for one step: the base vectors plus one matrix-vector product."""
-        v = self.base.copy()
-        v[self.rows] += self.row_map @ theta
-        nz, m = self.problem.n_variables, self.problem.n_constraints
-        lo, hi = v[nz : nz + m], v[nz + m :]
-        # Equality rows get l and u from two rows of the product, which BLAS may round apart by
-        # one ulp; OSQP then refuses the update (l > u) and silently keeps the old vectors.
-        np.maximum(hi, lo, out=hi)
-        return v[:nz], lo, hi
+        """``(q, l, u)`` for one step, three new arrays (see :meth:`ParametricQP.vectors`)."""
+        return self.parametric.vectors(theta)
+
+    def updates(self, theta: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+        """``(q, l, u)`` for a solver's update, ``None`` where a vector never changes (see
+        :meth:`ParametricQP.updates`)."""
+        return self.parametric.updates(theta)
 
     def relaxed(self, lo: np.ndarray, hi: np.ndarray, s: np.ndarray) -> None:
         """Widen the output rows of a ``"hard"`` QP in place by ``s >= 0``: ``y_min - s <= y <= y_max + s``."""
@@ -373,13 +237,7 @@ class MPCQP:
         )
 
 
-def _theta_slices(n: int, nu: int, ny: int, d: int, N: int) -> tuple[slice, slice, slice, slice]:
-    a = n
-    b = a + (d - 1) * nu
-    c = b + N * ny
-    return slice(0, a), slice(a, b), slice(b, c), slice(c, c + nu)
-
-
+# --------------------------------------------------------------------------- operators
 def _difference_operator(N: int, nu: int) -> sp.csr_matrix:
     """``D`` with ``(D U)_i = u(k+i) - u(k+i-1)`` for ``i >= 1`` and ``(D U)_0 = u(k)`` (minus ``u(k-1)`` via theta)."""
     return (sp.eye(N * nu) - sp.kron(sp.eye(N, k=-1), sp.eye(nu))).tocsr()
@@ -396,6 +254,13 @@ def _tiled_index(N: int, block: int, idx: np.ndarray) -> np.ndarray:
     return (np.arange(N)[:, None] * block + idx[None, :]).reshape(-1)
 
 
+def _previous_input_map(layout: _Layout) -> np.ndarray:
+    """``E`` as a map from theta, ``E theta = [u(k-1); 0; ...; 0]``: what the first rate subtracts."""
+    E = np.zeros((layout.nU, layout.n_theta))
+    E[: layout.nu, layout.slices[3]] = np.eye(layout.nu)
+    return E
+
+
 def input_hessian(Gamma: np.ndarray, weights: MPCWeights, horizon: int) -> np.ndarray:
     """The Hessian of ``J`` in ``U`` alone: ``2 (Gamma' Q_N Gamma + R_N + D' Rd_N D)`` (condensed, no slacks).
 
@@ -409,165 +274,205 @@ def input_hessian(Gamma: np.ndarray, weights: MPCWeights, horizon: int) -> np.nd
     return Hm + Hm.T  # = 2 Hm, symmetrised
 
 
-def _assemble(
-    formulation: str,
-    plant: Plant,
-    N: int,
-    weights: MPCWeights,
-    bounds: MPCBounds,
-    n_states: int,
-    Yz: sp.csr_matrix,
-    Ytheta: np.ndarray,
-    eq_A: sp.csr_matrix,
-    eq_theta: np.ndarray,
-    variant: str,
-) -> MPCQP:
-    """Build the QP from a formulation's output expression ``Y = Ytheta theta + Yz [U; X]`` and equality rows.
+# --------------------------------------------------------------------------- the formulations' data
+@dataclass(frozen=True, eq=False)
+class _Formulation:
+    """What distinguishes a formulation: its core variables ``z_core = [U; X]``, the predicted outputs
+    ``Y = Ytheta theta + Yz z_core`` and its equality rows ``eq_A z_core = eq_theta theta`` (the dynamics
+    of the sparse formulation; none for the condensed one)."""
 
-    Everything but the output expression and the equality rows (the dynamics
-    of the sparse formulation) is shared by both formulations.
+    name: str
+    layout: _Layout
+    n_states: int
+    Yz: sp.csr_matrix
+    Ytheta: np.ndarray
+    eq_A: sp.csr_matrix
+    eq_theta: np.ndarray
+
+    @property
+    def n_core(self) -> int:
+        """Length of ``z_core = [U; X]``."""
+        return self.layout.nU + self.n_states
+
+    @property
+    def input_part(self) -> sp.csr_matrix:
+        """``S`` with ``U = S z_core``."""
+        nU = self.layout.nU
+        return sp.hstack([sp.eye(nU), sp.csr_matrix((nU, self.n_states))]).tocsr()
+
+
+def _core_cost(form: _Formulation, weights: MPCWeights, variant: str) -> tuple[sp.csr_matrix, np.ndarray]:
+    """``J`` on ``z_core`` as ``1/2 z'P z + (Q_theta theta)'z`` plus a constant: ``(P_core, Q_theta)``.
+
+    Zero for ``"violation"``: the first stage of prioritised soft bounds costs only the slacks.
     """
+    L = form.layout
+    ncore, nth = form.n_core, L.n_theta
+    if variant == "violation":
+        return sp.csr_matrix((ncore, ncore)), np.zeros((ncore, nth))
+    eye = sp.eye(L.N)
+    Qb = sp.kron(eye, sp.csr_matrix(weights.Q)).tocsr()
+    Rb = sp.kron(eye, sp.csr_matrix(weights.R))
+    Rdb = sp.kron(eye, sp.csr_matrix(weights.R_delta))
+    D = _difference_operator(L.N, L.nu)
+    R_theta = np.zeros((L.N * L.ny, nth))  # Y_ref out of theta
+    R_theta[:, L.slices[2]] = np.eye(L.N * L.ny)
+    S, Yz = form.input_part, form.Yz
+    P_core = 2.0 * (Yz.T @ Qb @ Yz + S.T @ (Rb + D.T @ Rdb @ D) @ S)
+    # The first rate is D U - E u(k-1): its cross term with theta enters q.
+    q_theta = 2.0 * (Yz.T @ (Qb @ (form.Ytheta - R_theta))) - 2.0 * (S.T @ (D.T @ (Rdb @ _previous_input_map(L))))
+    return P_core, np.asarray(q_theta)
+
+
+def _slack_cost(P_core: sp.csr_matrix, q_theta_core: np.ndarray, ns: int, rho: float):
+    """Append ``ns`` slacks with cost ``rho (s + s^2)``: ``(P, q0, q_theta)`` of the whole ``z``."""
+    P = sp.block_diag([P_core, sp.eye(ns) * (2.0 * rho)], format="csc") if ns else sp.csc_matrix(P_core)
+    P = ((P + P.T) * 0.5).tocsc()
+    q_theta = np.vstack([q_theta_core, np.zeros((ns, q_theta_core.shape[1]))])
+    q0 = np.concatenate([np.zeros(P_core.shape[0]), np.full(ns, rho)])
+    return P, q0, q_theta
+
+
+# --------------------------------------------------------------------------- constraint rows
+class _RowBlocks:
+    """Constraint rows ``l0 + L theta <= A z <= u0 + U theta``, stacked in the order they are added."""
+
+    def __init__(self, n_core: int, n_slack: int, n_theta: int) -> None:
+        self.n_core, self.n_slack, self.n_theta = n_core, n_slack, n_theta
+        self.A: list[sp.spmatrix] = []
+        self.lo: list[np.ndarray] = []
+        self.hi: list[np.ndarray] = []
+        self.lo_theta: list[np.ndarray] = []
+        self.hi_theta: list[np.ndarray] = []
+        self.count = 0
+
+    def core(self, M: sp.spmatrix) -> sp.csr_matrix:
+        """Pad a block acting on ``z_core`` with zero slack columns."""
+        return sp.hstack([M, sp.csr_matrix((M.shape[0], self.n_slack))]).tocsr()
+
+    def add(self, A_rows, lo, hi, lo_theta=None, hi_theta=None) -> slice:
+        """Append rows (``None`` maps: the side does not depend on theta); returns their slice."""
+        m = A_rows.shape[0]
+        self.A.append(A_rows)
+        self.lo.append(np.asarray(lo, dtype=float))
+        self.hi.append(np.asarray(hi, dtype=float))
+        self.lo_theta.append(np.zeros((m, self.n_theta)) if lo_theta is None else np.asarray(lo_theta))
+        self.hi_theta.append(np.zeros((m, self.n_theta)) if hi_theta is None else np.asarray(hi_theta))
+        self.count += m
+        return slice(self.count - m, self.count)
+
+    def stacked(self):
+        """``(A, l0, u0, L, U)``; an unconstrained MPC still gets an (empty) constraint matrix for OSQP."""
+        if not self.A:
+            empty = np.zeros((0, self.n_theta))
+            return sp.csc_matrix((0, self.n_core + self.n_slack)), np.zeros(0), np.zeros(0), empty, empty
+        return (
+            sp.vstack(self.A).tocsc(),
+            np.concatenate(self.lo),
+            np.concatenate(self.hi),
+            np.vstack(self.lo_theta),
+            np.vstack(self.hi_theta),
+        )
+
+
+def _dynamics_rows(rows: _RowBlocks, form: _Formulation) -> None:
+    """``eq_A z_core = eq_theta theta`` (the sparse formulation's dynamics)."""
+    if form.eq_A.shape[0]:
+        zeros = np.zeros(form.eq_A.shape[0])
+        rows.add(rows.core(form.eq_A), zeros, zeros, form.eq_theta, form.eq_theta)
+
+
+def _input_rows(rows: _RowBlocks, form: _Formulation, bounds: MPCBounds) -> None:
+    """``u_min <= u(k+i) <= u_max`` for the bounded inputs."""
+    L, ub = form.layout, bounds.bounded_inputs
+    if ub.size:
+        idx = _tiled_index(L.N, L.nu, ub)
+        rows.add(rows.core(_selector(form.n_core, idx)), np.tile(bounds.u_min[ub], L.N), np.tile(bounds.u_max[ub], L.N))
+
+
+def _rate_rows(rows: _RowBlocks, form: _Formulation, bounds: MPCBounds) -> None:
+    """``du_min + E u(k-1) <= D U <= du_max + E u(k-1)`` for the rate-bounded inputs."""
+    L, rb = form.layout, bounds.rate_bounded_inputs
+    if rb.size:
+        idx = _tiled_index(L.N, L.nu, rb)
+        A_rows = rows.core(_selector(L.nU, idx) @ _difference_operator(L.N, L.nu) @ form.input_part)
+        E_sel = _previous_input_map(L)[idx]
+        rows.add(A_rows, np.tile(bounds.du_min[rb], L.N), np.tile(bounds.du_max[rb], L.N), E_sel, E_sel)
+
+
+def _output_rows(rows: _RowBlocks, form: _Formulation, bounds: MPCBounds, soft: bool) -> slice:
+    """``y_min (- s) <= Ytheta theta + Yz z_core (+ s) <= y_max`` for the bounded outputs, and ``s >= 0``.
+
+    Returns the slice of the hard output rows (empty when ``soft``).
+    """
+    L, yb = form.layout, bounds.bounded_outputs
+    if not yb.size:
+        return slice(0, 0)
+    idx = _tiled_index(L.N, L.ny, yb)
+    Ysel, Yth = form.Yz[idx], form.Ytheta[idx]
+    lo, hi = np.tile(bounds.y_min[yb], L.N), np.tile(bounds.y_max[yb], L.N)
+    if not soft:
+        return rows.add(rows.core(Ysel), lo, hi, -Yth, -Yth)
+    ns = rows.n_slack
+    S = sp.eye(ns, format="csr")
+    fin_lo, fin_hi = np.flatnonzero(np.isfinite(lo)), np.flatnonzero(np.isfinite(hi))
+    if fin_lo.size:  # y + s >= y_min
+        rows.add(sp.hstack([Ysel[fin_lo], S[fin_lo]]).tocsr(), lo[fin_lo], np.full(fin_lo.size, np.inf), -Yth[fin_lo])
+    if fin_hi.size:  # y - s <= y_max
+        A_rows = sp.hstack([Ysel[fin_hi], -S[fin_hi]]).tocsr()
+        rows.add(A_rows, np.full(fin_hi.size, -np.inf), hi[fin_hi], None, -Yth[fin_hi])
+    rows.add(sp.hstack([sp.csr_matrix((ns, form.n_core)), S]).tocsr(), np.zeros(ns), np.full(ns, np.inf))
+    return slice(0, 0)
+
+
+# --------------------------------------------------------------------------- assembly
+def _assemble(form: _Formulation, weights: MPCWeights, bounds: MPCBounds, variant: str) -> MPCQP:
+    """The QP of a formulation: the shared cost and constraint rows on top of its output expression."""
     if variant not in VARIANTS:
         raise InvalidParameterError(f"variant must be one of {VARIANTS}, got {variant!r}.")
-    n, nu, ny, d = plant.n, plant.nu, plant.ny, plant.delay
-    nU = N * nu
-    ncore = nU + n_states
-    sx, sp_, sr, su = _theta_slices(n, nu, ny, d, N)
-    nth = su.stop
-
-    Qb = sp.kron(sp.eye(N), sp.csr_matrix(weights.Q)).tocsr()
-    Rb = sp.kron(sp.eye(N), sp.csr_matrix(weights.R))
-    Rdb = sp.kron(sp.eye(N), sp.csr_matrix(weights.R_delta))
-    D = _difference_operator(N, nu)
-    # u(k-1) enters the first rate: D U - E u(k-1); E = [I; 0; ...] as a map from theta.
-    E_theta = np.zeros((nU, nth))
-    E_theta[:nu, su] = np.eye(nu)
-    R_theta = np.zeros((N * ny, nth))
-    R_theta[:, sr] = np.eye(N * ny)
-
-    # ---- cost on the core variables [U; X]
-    to_core_U = sp.hstack([sp.eye(nU), sp.csr_matrix((nU, n_states))]).tocsr()  # U = S z_core
-    if variant == "violation":  # the first stage of prioritised soft bounds: only the slacks cost
-        P_core = sp.csr_matrix((ncore, ncore))
-        q_core_theta = np.zeros((ncore, nth))
-    else:
-        P_core = 2.0 * (Yz.T @ Qb @ Yz + to_core_U.T @ (Rb + D.T @ Rdb @ D) @ to_core_U)
-        q_core_theta = 2.0 * (Yz.T @ (Qb @ (Ytheta - R_theta))) - 2.0 * (to_core_U.T @ (D.T @ (Rdb @ E_theta)))
-        q_core_theta = np.asarray(q_core_theta)
-
-    # ---- slacks of the soft output bounds: one per bounded output and step
+    L = form.layout
     yb = bounds.bounded_outputs
     soft = variant != "hard" and yb.size > 0
-    ns = N * len(yb) if soft else 0
-    nz = ncore + ns
+    ns = L.N * len(yb) if soft else 0  # one slack per bounded output and step
     rho = 1.0 if variant == "violation" else bounds.soft_weight
     if soft and not np.isfinite(rho):
         raise InvalidParameterError(
             "an infinite soft_weight means prioritised soft bounds: build variant='violation' and "
             "variant='hard' instead of one 'penalty' QP."
         )
-    P = sp.block_diag([P_core, sp.eye(ns) * (2.0 * rho)], format="csc") if ns else sp.csc_matrix(P_core)
-    P = ((P + P.T) * 0.5).tocsc()
-    q_theta = np.vstack([q_core_theta, np.zeros((ns, nth))])
-    q0 = np.concatenate([np.zeros(ncore), np.full(ns, rho)])
+    P, q0, q_theta = _slack_cost(*_core_cost(form, weights, variant), ns, rho)
 
-    def core(M: sp.spmatrix) -> sp.csr_matrix:  # pad a block acting on [U; X] with zero slack columns
-        return sp.hstack([M, sp.csr_matrix((M.shape[0], ns))]).tocsr()
-
-    blocks_A: list[sp.spmatrix] = []
-    l0: list[np.ndarray] = []
-    u0: list[np.ndarray] = []
-    l_th: list[np.ndarray] = []
-    u_th: list[np.ndarray] = []
-
-    def add(A_rows, lo, hi, lo_theta=None, hi_theta=None) -> None:
-        m = A_rows.shape[0]
-        blocks_A.append(A_rows)
-        l0.append(np.asarray(lo, dtype=float))
-        u0.append(np.asarray(hi, dtype=float))
-        l_th.append(np.zeros((m, nth)) if lo_theta is None else np.asarray(lo_theta))
-        u_th.append(np.zeros((m, nth)) if hi_theta is None else np.asarray(hi_theta))
-
-    # dynamics (sparse formulation only): eq_A z_core = eq_theta theta
-    if eq_A.shape[0]:
-        zeros = np.zeros(eq_A.shape[0])
-        add(core(eq_A), zeros, zeros, eq_theta, eq_theta)
-    # input bounds
-    ub = bounds.bounded_inputs
-    if ub.size:
-        idx = _tiled_index(N, nu, ub)
-        add(core(_selector(ncore, idx)), np.tile(bounds.u_min[ub], N), np.tile(bounds.u_max[ub], N))
-    # rate bounds: du_min + E u(k-1) <= D U <= du_max + E u(k-1)
-    rb = bounds.rate_bounded_inputs
-    if rb.size:
-        idx = _tiled_index(N, nu, rb)
-        rows = core(_selector(nU, idx) @ D @ to_core_U)
-        E_sel = E_theta[idx]
-        add(rows, np.tile(bounds.du_min[rb], N), np.tile(bounds.du_max[rb], N), E_sel, E_sel)
-    # output bounds: y = Ytheta theta + Yz z_core
-    output_block = slice(0, 0)
-    if yb.size:
-        idx = _tiled_index(N, ny, yb)
-        Ysel = Yz[idx]
-        Yth = Ytheta[idx]
-        lo = np.tile(bounds.y_min[yb], N)
-        hi = np.tile(bounds.y_max[yb], N)
-        if not soft:
-            start = sum(b.shape[0] for b in blocks_A)
-            output_block = slice(start, start + len(idx))
-            add(core(Ysel), lo, hi, -Yth, -Yth)
-        else:
-            S = sp.eye(ns, format="csr")
-            fin_lo = np.flatnonzero(np.isfinite(lo))
-            fin_hi = np.flatnonzero(np.isfinite(hi))
-            if fin_lo.size:  # y + s >= y_min
-                A_rows = sp.hstack([Ysel[fin_lo], S[fin_lo]]).tocsr()
-                add(A_rows, lo[fin_lo], np.full(fin_lo.size, np.inf), -Yth[fin_lo], None)
-            if fin_hi.size:  # y - s <= y_max
-                A_rows = sp.hstack([Ysel[fin_hi], -S[fin_hi]]).tocsr()
-                add(A_rows, np.full(fin_hi.size, -np.inf), hi[fin_hi], None, -Yth[fin_hi])
-            add(sp.hstack([sp.csr_matrix((ns, ncore)), S]).tocsr(), np.zeros(ns), np.full(ns, np.inf))
-
-    if blocks_A:
-        A = sp.vstack(blocks_A).tocsc()
-        l_base, u_base = np.concatenate(l0), np.concatenate(u0)
-        l_theta, u_theta = np.vstack(l_th), np.vstack(u_th)
-    else:  # an unconstrained MPC still needs a constraint matrix for OSQP
-        A = sp.csc_matrix((0, nz))
-        l_base = u_base = np.zeros(0)
-        l_theta = u_theta = np.zeros((0, nth))
+    rows = _RowBlocks(form.n_core, ns, L.n_theta)
+    _dynamics_rows(rows, form)
+    _input_rows(rows, form, bounds)
+    _rate_rows(rows, form, bounds)
+    output_block = _output_rows(rows, form, bounds, soft)
+    A, l0, u0, l_theta, u_theta = rows.stacked()
     A.eliminate_zeros()
     P.eliminate_zeros()
 
-    full_map = np.vstack([q_theta, l_theta, u_theta])
-    rows = np.flatnonzero(np.abs(full_map).sum(axis=1) > 0)
-    base = np.concatenate([q0, l_base, u_base])
-    problem = QPProblem(P=P, q=q0.copy(), A=A, l=l_base.copy(), u=u_base.copy())
-    output_z = sp.hstack([Yz, sp.csr_matrix((N * ny, ns))]).tocsr()
-    for a in (rows, full_map, base, Ytheta):
-        a.setflags(write=False)
+    problem = QPProblem(P=P, q=q0, A=A, l=l0, u=u0)
+    parametric = ParametricQP.from_maps(problem, q_theta, l_theta, u_theta, _THETA)
+    output_theta = np.array(form.Ytheta)
+    output_theta.setflags(write=False)
     return MPCQP(
-        problem=problem,
-        formulation=formulation,
-        horizon=N,
-        nu=nu,
-        ny=ny,
-        n=n,
-        delay=d,
+        parametric=parametric,
+        formulation=form.name,
+        horizon=L.N,
+        nu=L.nu,
+        ny=L.ny,
+        n=L.n,
+        delay=L.d,
         variant=variant,
         n_slack=ns,
         output_block=output_block,
-        output_theta=Ytheta,
-        output_z=output_z,
-        rows=rows,
-        row_map=np.ascontiguousarray(full_map[rows]),
-        base=base,
+        output_theta=output_theta,
+        output_z=sp.hstack([form.Yz, sp.csr_matrix((L.N * L.ny, ns))]).tocsr(),
     )
 
 
 def _check_args(plant: Plant, weights: MPCWeights, bounds: MPCBounds) -> None:
-    if not isinstance(plant, Plant):
-        raise InvalidParameterError(f"plant must be a perfect_control.Plant, got {type(plant).__name__}.")
+    as_plant(plant)
     if not isinstance(weights, MPCWeights):
         raise InvalidParameterError("weights must come from mpc_weights(plant, Q, R, R_delta).")
     if not isinstance(bounds, MPCBounds):
@@ -593,17 +498,23 @@ def condensed_qp(model: PredictionModel, weights: MPCWeights, bounds: MPCBounds,
     """
     if not isinstance(model, PredictionModel):
         raise InvalidParameterError(f"model must be a PredictionModel, got {type(model).__name__}.")
-    plant, N = model.plant, model.horizon
+    plant = model.plant
     _check_args(plant, weights, bounds)
-    n, nu, ny, d = plant.n, plant.nu, plant.ny, plant.delay
-    sx, sp_, sr, su = _theta_slices(n, nu, ny, d, N)
-    Ytheta = np.zeros((N * ny, su.stop))
+    L = _Layout.of(plant, model.horizon)
+    sx, sp_, _, _ = L.slices
+    Ytheta = np.zeros((L.N * L.ny, L.n_theta))
     Ytheta[:, sx] = model.Phi
     Ytheta[:, sp_] = model.H
-    Yz = sp.csr_matrix(model.Gamma)
-    empty = sp.csr_matrix((0, N * nu))
-    variant = default_variant(bounds) if variant is None else variant
-    return _assemble("condensed", plant, N, weights, bounds, 0, Yz, Ytheta, empty, np.zeros((0, su.stop)), variant)
+    form = _Formulation(
+        name="condensed",
+        layout=L,
+        n_states=0,
+        Yz=sp.csr_matrix(model.Gamma),
+        Ytheta=Ytheta,
+        eq_A=sp.csr_matrix((0, L.nU)),
+        eq_theta=np.zeros((0, L.n_theta)),
+    )
+    return _assemble(form, weights, bounds, default_variant(bounds) if variant is None else variant)
 
 
 def sparse_qp(plant: Plant, horizon: int, weights: MPCWeights, bounds: MPCBounds, variant: str | None = None) -> MPCQP:
@@ -617,19 +528,23 @@ def sparse_qp(plant: Plant, horizon: int, weights: MPCWeights, bounds: MPCBounds
     """
     N = as_positive_int(horizon, "horizon")
     _check_args(plant, weights, bounds)
-    n, nu, ny, d = plant.n, plant.nu, plant.ny, plant.delay
-    sx, sp_, sr, su = _theta_slices(n, nu, ny, d, N)
-    nU, nX = N * nu, N * n
+    L = _Layout.of(plant, N)
+    n, nX = L.n, N * L.n
+    sx, sp_, _, _ = L.slices
     # The free state A^d x + sum_p A^p B u(k-p): the free response of the plant with C = I.
-    Ad, Hx = Plant(plant.A, plant.B, np.eye(n), d).free_response_matrices
+    Ad, Hx = Plant(plant.A, plant.B, np.eye(n), L.d).free_response_matrices
     A_, B_ = sp.csr_matrix(plant.A), sp.csr_matrix(plant.B)
-    dyn_U = -sp.kron(sp.eye(N), B_)
-    dyn_X = sp.eye(nX) - sp.kron(sp.eye(N, k=-1), A_)
-    eq_A = sp.hstack([dyn_U, dyn_X]).tocsr()
-    eq_theta = np.zeros((nX, su.stop))
+    eq_A = sp.hstack([-sp.kron(sp.eye(N), B_), sp.eye(nX) - sp.kron(sp.eye(N, k=-1), A_)]).tocsr()
+    eq_theta = np.zeros((nX, L.n_theta))
     eq_theta[:n, sx] = Ad
     eq_theta[:n, sp_] = Hx
-    Yz = sp.hstack([sp.csr_matrix((N * ny, nU)), sp.kron(sp.eye(N), sp.csr_matrix(plant.C))]).tocsr()
-    Ytheta = np.zeros((N * ny, su.stop))
-    variant = default_variant(bounds) if variant is None else variant
-    return _assemble("sparse", plant, N, weights, bounds, nX, Yz, Ytheta, eq_A, eq_theta, variant)
+    form = _Formulation(
+        name="sparse",
+        layout=L,
+        n_states=nX,
+        Yz=sp.hstack([sp.csr_matrix((N * L.ny, L.nU)), sp.kron(sp.eye(N), sp.csr_matrix(plant.C))]).tocsr(),
+        Ytheta=np.zeros((N * L.ny, L.n_theta)),
+        eq_A=eq_A,
+        eq_theta=eq_theta,
+    )
+    return _assemble(form, weights, bounds, default_variant(bounds) if variant is None else variant)

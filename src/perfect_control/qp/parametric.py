@@ -54,35 +54,35 @@ def _as_index(idx: np.ndarray) -> slice | np.ndarray:
     return idx
 
 
-class _Part:
-    """How one of ``q``, ``l``, ``u`` is made from the product ``w = K theta``.
+def _part(offset: np.ndarray, adds: list, width: int):
+    """The function ``w -> vector`` that makes one of ``q``, ``l``, ``u`` from the product ``w = K theta``.
 
-    ``adds`` are pairs ``(entries of the vector, entries of w)``; no pair
-    means the vector does not depend on ``theta``.
+    ``adds`` are pairs ``(entries of the vector, entries of w)``; ``None`` when
+    there is none (the vector does not depend on ``theta``). ``width`` is the
+    length of ``w``. The result is a new array, a slice of ``w`` or ``w`` itself.
     """
+    if not adds:
+        return None
+    offset = _frozen(np.array(offset, dtype=np.float64))  # a copy: the problem's vectors may change
+    (entries, source), *more = adds
+    if not more and isinstance(entries, slice) and entries == slice(0, offset.size):  # every entry changes
+        if offset.any():
+            return lambda w: w[source] + offset
+        if source == slice(0, width):
+            return _same
+        return lambda w: w[source]
 
-    __slots__ = ("offset", "adds", "direct", "dense")
-
-    def __init__(self, offset: np.ndarray, adds: list[tuple[slice | np.ndarray, slice | np.ndarray]]) -> None:
-        self.offset = offset
-        self.adds = adds
-        whole = len(adds) == 1 and isinstance(adds[0][0], slice) and adds[0][0] == slice(0, offset.size)
-        #: the vector is ``w[source]`` (+ offset when it is not zero): no copy of the offset needed
-        self.direct = adds[0][1] if whole else None
-        self.dense = whole and offset.any()
-
-    @property
-    def changes(self) -> bool:
-        return bool(self.adds)
-
-    def value(self, w: np.ndarray) -> np.ndarray:
-        """The vector for the product ``w`` (only for a part that changes); a new array or a slice of ``w``."""
-        if self.direct is not None:
-            return w[self.direct] + self.offset if self.dense else w[self.direct]
-        v = self.offset.copy()
-        for entries, source in self.adds:
+    def scatter(w: np.ndarray) -> np.ndarray:
+        v = offset.copy()
+        for entries, source in adds:
             v[entries] += w[source]
         return v
+
+    return scatter
+
+
+def _same(w: np.ndarray) -> np.ndarray:
+    return w
 
 
 @dataclass(frozen=True, eq=False)
@@ -107,11 +107,9 @@ class ParametricQP:
     rows: np.ndarray
     row_map: np.ndarray
     parameter: str = "theta"
-    _q: _Part = field(init=False, repr=False)
-    _l: _Part = field(init=False, repr=False)
-    _u: _Part = field(init=False, repr=False)
-    _same_lu: bool = field(init=False, repr=False)
     _product: np.ndarray = field(init=False, repr=False)
+    _parts: tuple = field(init=False, repr=False)
+    _same_lu: bool = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         pr = self.problem
@@ -141,16 +139,17 @@ class ParametricQP:
         setattr_(self, "_product", _frozen(product))
         a, b = rq.size, rq.size + rl.size
         c = b + int(own.sum())
-        self_q = _Part(pr.q, [(_as_index(rq), slice(0, a))] if rq.size else [])
-        self_l = _Part(pr.l, [(_as_index(rl), slice(a, b))] if rl.size else [])
         u_adds = []
         if shared.any():
             u_adds.append((_as_index(ru[shared]), _as_index(a + at[shared])))
         if own.any():
             u_adds.append((_as_index(ru[own]), slice(b, c)))
-        setattr_(self, "_q", self_q)
-        setattr_(self, "_l", self_l)
-        setattr_(self, "_u", _Part(pr.u, u_adds))
+        parts = (
+            _part(pr.q, [(_as_index(rq), slice(0, a))] if rq.size else [], c),
+            _part(pr.l, [(_as_index(rl), slice(a, b))] if rl.size else [], c),
+            _part(pr.u, u_adds, c),
+        )
+        setattr_(self, "_parts", parts)
         same = bool(rl.size) and not own.any() and shared.sum() == rl.size and np.array_equal(pr.l, pr.u)
         setattr_(self, "_same_lu", same)
 
@@ -200,7 +199,7 @@ class ParametricQP:
     @property
     def changing(self) -> tuple[bool, bool, bool]:
         """Whether ``q``, ``l``, ``u`` depend on ``theta`` at all."""
-        return self._q.changes, self._l.changes, self._u.changes
+        return tuple(f is not None for f in self._parts)
 
     # ------------------------------------------------------------ per step
     def updates(self, theta: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
@@ -210,21 +209,23 @@ class ParametricQP:
         arrays are new at every call (or slices of a new array); no
         validation: ``theta`` has length :attr:`n_parameters`.
         """
-        w = self._product @ theta
-        q = self._q.value(w) if self._q.adds else None
-        l = self._l.value(w) if self._l.adds else None
+        w = self._product.dot(theta)
+        fq, fl, fu = self._parts
+        l = None if fl is None else fl(w)
         if self._same_lu:
-            return q, l, l
-        return q, l, (self._u.value(w) if self._u.adds else None)
+            return (None if fq is None else fq(w)), l, l
+        return (None if fq is None else fq(w)), l, (None if fu is None else fu(w))
 
     def vectors(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(q, l, u)`` at ``theta``: three distinct new arrays, free to change in place (no validation)."""
-        w = self._product @ theta
-        q = self._q.value(w) if self._q.adds else self.problem.q.copy()
-        l = self._l.value(w) if self._l.adds else self.problem.l.copy()
+        w = self._product.dot(theta)
+        fq, fl, fu = self._parts
+        pr = self.problem
+        q = pr.q.copy() if fq is None else fq(w)
+        l = pr.l.copy() if fl is None else fl(w)
         if self._same_lu:
             return q, l, l.copy()
-        return q, l, (self._u.value(w) if self._u.adds else self.problem.u.copy())
+        return q, l, (pr.u.copy() if fu is None else fu(w))
 
     def at(self, theta: np.ndarray) -> QPProblem:
         """The full QP at ``theta``, for one-off solves and inspection."""

@@ -1,0 +1,138 @@
+"""The settings of an MPC problem: its cost weights and its bounds, validated once.
+
+:func:`mpc_weights` and :func:`mpc_bounds` turn what a user passes (scalars,
+vectors, matrices, ``None``) into :class:`MPCWeights` and :class:`MPCBounds`,
+through the package's shared validators
+(:func:`~perfect_control._validation.as_weight`,
+:func:`~perfect_control._validation.as_bounds`), so that every mistake raises
+the same class here as in the one-step QP.
+"""
+
+from __future__ import annotations
+
+import numbers
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .._validation import as_bounds, as_nonnegative_float, as_weight
+from ..core.plant import Plant
+from ..errors import InvalidParameterError
+
+__all__ = ["MPCWeights", "MPCBounds", "mpc_weights", "mpc_bounds", "OUTPUT_CONSTRAINT_KINDS"]
+
+#: How output bounds are imposed: with slack variables, or as hard rows.
+OUTPUT_CONSTRAINT_KINDS = ("soft", "hard")
+
+
+@dataclass(frozen=True)
+class MPCWeights:
+    """The weights of the MPC cost as symmetric PSD matrices.
+
+    ``Q`` (ny, ny) on the output error, ``R`` (nu, nu) on the input and
+    ``R_delta`` (nu, nu) on the input rate ``u(k+i) - u(k+i-1)``.
+    """
+
+    Q: np.ndarray
+    R: np.ndarray
+    R_delta: np.ndarray
+
+
+def mpc_weights(plant: Plant, Q=None, R=None, R_delta=None) -> MPCWeights:
+    """Validate the weights. Defaults as in MATLAB's MPC toolbox: ``Q = I``, ``R = 0``, ``R_delta = 0.1 I``.
+
+    Each weight may be a scalar ``w`` (meaning ``w I``), a vector (the
+    diagonal) or a symmetric PSD matrix. Bad values raise the classes of
+    :func:`~perfect_control._validation.as_weight`.
+    """
+    return MPCWeights(
+        Q=as_weight(Q, "Q", plant.ny, 1.0),
+        R=as_weight(R, "R", plant.nu, 0.0),
+        R_delta=as_weight(R_delta, "R_delta", plant.nu, 0.1),
+    )
+
+
+@dataclass(frozen=True)
+class MPCBounds:
+    """Validated bounds, ``-inf`` / ``+inf`` where a side is absent.
+
+    Attributes
+    ----------
+    u_min, u_max, du_min, du_max: (nu,)
+        Hard input and input-rate bounds.
+    y_min, y_max: (ny,)
+        Output bounds, applied to ``y(k+d), ..., y(k+d+N-1)``.
+    output_constraints:
+        ``"soft"`` (slack variables with penalty ``soft_weight``) or ``"hard"``.
+    soft_weight:
+        The exact-penalty weight ``rho`` of the slacks, cost ``rho (s + s^2)``.
+    """
+
+    u_min: np.ndarray
+    u_max: np.ndarray
+    du_min: np.ndarray
+    du_max: np.ndarray
+    y_min: np.ndarray
+    y_max: np.ndarray
+    output_constraints: str
+    soft_weight: float
+
+    @property
+    def bounded_inputs(self) -> np.ndarray:
+        """Indices of inputs with a finite bound on either side."""
+        return np.flatnonzero(np.isfinite(self.u_min) | np.isfinite(self.u_max))
+
+    @property
+    def rate_bounded_inputs(self) -> np.ndarray:
+        """Indices of inputs with a finite rate bound on either side."""
+        return np.flatnonzero(np.isfinite(self.du_min) | np.isfinite(self.du_max))
+
+    @property
+    def bounded_outputs(self) -> np.ndarray:
+        """Indices of outputs with a finite bound on either side."""
+        return np.flatnonzero(np.isfinite(self.y_min) | np.isfinite(self.y_max))
+
+
+def _soft_weight(value: Any) -> float:
+    """``rho > 0``, or ``inf`` for prioritised soft bounds (violation first, then the cost)."""
+    if isinstance(value, numbers.Real) and not isinstance(value, bool) and value == np.inf:
+        return float("inf")
+    return as_nonnegative_float(value, "soft_weight", positive=True)
+
+
+def mpc_bounds(
+    plant: Plant,
+    u_min=None,
+    u_max=None,
+    du_min=None,
+    du_max=None,
+    y_min=None,
+    y_max=None,
+    output_constraints: str = "soft",
+    soft_weight: float = np.inf,
+) -> MPCBounds:
+    """Validate the bounds: scalars or vectors, ``None`` or ``∓inf`` for an absent side.
+
+    ``min > max``, wrong lengths, NaN, or an infinity on the wrong side raise
+    the classes of :func:`~perfect_control._validation.as_bounds` at once,
+    not at the first solve.
+    """
+    if output_constraints not in OUTPUT_CONSTRAINT_KINDS:
+        raise InvalidParameterError(
+            f"output_constraints must be one of {OUTPUT_CONSTRAINT_KINDS}, got {output_constraints!r}."
+        )
+    inputs, outputs = ("input", "nu"), ("output", "ny")
+    u_lo, u_hi = as_bounds(u_min, u_max, ("u_min", "u_max"), plant.nu, per=inputs)
+    du_lo, du_hi = as_bounds(du_min, du_max, ("du_min", "du_max"), plant.nu, per=inputs)
+    y_lo, y_hi = as_bounds(y_min, y_max, ("y_min", "y_max"), plant.ny, per=outputs)
+    return MPCBounds(
+        u_min=u_lo,
+        u_max=u_hi,
+        du_min=du_lo,
+        du_max=du_hi,
+        y_min=y_lo,
+        y_max=y_hi,
+        output_constraints=output_constraints,
+        soft_weight=_soft_weight(soft_weight),
+    )
