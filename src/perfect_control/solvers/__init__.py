@@ -35,6 +35,7 @@ from functools import cache
 
 import qpsolvers
 
+from .._validation import as_solver_options
 from ..errors import InvalidParameterError, InvalidTypeError
 from .base import (
     DEFAULT_DUAL_TOLERANCE,
@@ -169,7 +170,7 @@ def make_solver(name: str, problem: QPProblem, options: dict | None = None, verb
         raise InvalidTypeError(f"solver name must be a string such as 'osqp', got {type(name).__name__}.")
     if not isinstance(problem, QPProblem):
         raise InvalidTypeError(f"problem must be a QPProblem, got {type(problem).__name__}.")
-    opts = dict(options or {})
+    opts = as_solver_options(options, "options")
     tols = {
         "primal_tolerance": float(opts.pop("primal_tolerance", primal_tolerance(name).value)),
         "dual_tolerance": float(opts.pop("dual_tolerance", dual_tolerance(name).value)),

@@ -1,0 +1,262 @@
+"""One class per mistake, wherever it is made.
+
+Each row is ``(callable, bad input, expected class, words the message must
+contain)``. The class is pinned exactly (``type(error) is cls``), so the same
+mistake cannot drift to different classes in different entry points again.
+The helpers of :mod:`perfect_control._validation` (and ``as_plant`` of
+:mod:`perfect_control.core.plant`) are the single source of these errors.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from perfect_control import (
+    MPC,
+    OneStepQP,
+    PerfectControl,
+    PredictionModel,
+    make_solver,
+    paper_example,
+    simulate,
+    simulate_batch,
+)
+from perfect_control._validation import as_bounds, as_preview, as_solver_options, as_weight
+from perfect_control.analysis.agreement import compare_runs
+from perfect_control.core.plant import as_plant
+from perfect_control.errors import (
+    DimensionError,
+    InvalidParameterError,
+    InvalidTypeError,
+    NonFiniteError,
+    NonFiniteSettingError,
+    PerfectControlError,
+)
+from perfect_control.mpc.problem import condensed_qp, mpc_bounds, mpc_weights, sparse_qp
+from perfect_control.qp.one_step_problem import build_one_step_qp, input_bounds
+
+PLANT, X0 = paper_example("C")  # n = 2, nu = 4, ny = 3, d = 3
+
+
+def one_step(**kwargs):
+    return OneStepQP(PLANT, **kwargs)
+
+
+def mpc(**kwargs):
+    return MPC(PLANT, 3, R=1e-3, **kwargs)
+
+
+def mpc_plan(y_ref):
+    return MPC(PLANT, 3, R=1e-3).plan(X0, None, y_ref)
+
+
+def solver(options):
+    return make_solver("osqp", build_one_step_qp(PLANT).stages[0].problem, options)
+
+
+def as_kwargs(make):
+    """A row's callable taking one dict of keyword arguments."""
+    return lambda kwargs: make(**kwargs)
+
+
+NAN_FOUR = [0.1, np.nan, 0.1, 0.1]
+
+#: (id, callable, bad input, expected class, words of the message)
+ROWS = [
+    # ---- bounds: the same mistake, the same class, in the one-step QP and in MPC
+    ("bounds/NaN/OneStepQP", as_kwargs(one_step), dict(u_min=np.nan), NonFiniteSettingError, ["u_min", "NaN"]),
+    ("bounds/NaN/OneStepQP entry", as_kwargs(one_step), dict(u_max=NAN_FOUR), NonFiniteSettingError, ["index 1"]),
+    ("bounds/NaN/MPC u", as_kwargs(mpc), dict(u_min=np.nan), NonFiniteSettingError, ["u_min", "NaN"]),
+    ("bounds/NaN/MPC du", as_kwargs(mpc), dict(du_max=NAN_FOUR), NonFiniteSettingError, ["du_max", "NaN"]),
+    ("bounds/NaN/MPC y", as_kwargs(mpc), dict(y_min=[0.0, np.nan, 0.0]), NonFiniteSettingError, ["y_min", "NaN"]),
+    (
+        "bounds/wrong-side inf/OneStepQP",
+        as_kwargs(one_step),
+        dict(u_min=np.inf),
+        InvalidParameterError,
+        ["u_min", "+inf", "no value can satisfy"],
+    ),
+    (
+        "bounds/wrong-side inf/MPC",
+        as_kwargs(mpc),
+        dict(y_max=-np.inf),
+        InvalidParameterError,
+        ["y_max", "-inf", "no value can satisfy"],
+    ),
+    (
+        "bounds/lo > hi/OneStepQP",
+        as_kwargs(one_step),
+        dict(u_min=[0, 0, 0, 2], u_max=1.0),
+        InvalidParameterError,
+        ["u_min must not exceed u_max", "u_min[3] = 2.0 > u_max[3] = 1.0"],
+    ),
+    (
+        "bounds/lo > hi/MPC",
+        as_kwargs(mpc),
+        dict(du_min=0.1, du_max=-0.1),
+        InvalidParameterError,
+        ["du_min must not exceed du_max"],
+    ),
+    (
+        "bounds/length/OneStepQP",
+        as_kwargs(one_step),
+        dict(u_min=np.zeros(3)),
+        DimensionError,
+        ["u_min", "length 4", "length nu = 4"],
+    ),
+    ("bounds/length/MPC", as_kwargs(mpc), dict(y_max=np.zeros(4)), DimensionError, ["y_max", "length ny = 3"]),
+    ("bounds/bool/OneStepQP", as_kwargs(one_step), dict(u_max=True), InvalidTypeError, ["u_max", "True"]),
+    ("bounds/bool/MPC", as_kwargs(mpc), dict(u_max=True), InvalidTypeError, ["u_max", "True"]),
+    ("bounds/text/OneStepQP", as_kwargs(one_step), dict(u_min="low"), InvalidTypeError, ["u_min", "string"]),
+    ("bounds/text/MPC", as_kwargs(mpc), dict(y_min="low"), InvalidTypeError, ["y_min", "string"]),
+    # ---- weights
+    ("weights/NaN scalar", as_kwargs(mpc), dict(Q=np.nan), NonFiniteSettingError, ["Q", "finite"]),
+    ("weights/inf diagonal", as_kwargs(mpc), dict(Q=[1.0, np.inf, 1.0]), NonFiniteSettingError, ["Q", "finite"]),
+    ("weights/NaN matrix", as_kwargs(mpc), dict(R_delta=np.full((4, 4), np.nan)), NonFiniteSettingError, ["R_delta"]),
+    ("weights/negative", as_kwargs(mpc), dict(Q=-1.0), InvalidParameterError, ["Q", ">= 0"]),
+    ("weights/negative diagonal", as_kwargs(mpc), dict(Q=[1, -1, 1]), InvalidParameterError, ["Q", ">= 0"]),
+    ("weights/asymmetric", as_kwargs(mpc), dict(Q=np.triu(np.ones((3, 3)))), InvalidParameterError, ["symmetric"]),
+    ("weights/indefinite", as_kwargs(mpc), dict(Q=np.diag([1.0, 1.0, 1.0]) - 2.0), InvalidParameterError, ["semidef"]),
+    ("weights/length", as_kwargs(mpc), dict(Q=[1.0, 2.0]), DimensionError, ["Q", "length 3"]),
+    ("weights/shape", as_kwargs(mpc), dict(Q=np.eye(4)), DimensionError, ["Q", "(3, 3)"]),
+    ("weights/bool", as_kwargs(mpc), dict(Q=True), InvalidTypeError, ["Q", "True"]),
+    ("weights/text", as_kwargs(mpc), dict(Q="heavy"), InvalidTypeError, ["Q", "string"]),
+    # ---- the MPC's reference preview
+    ("preview/length", mpc_plan, [1.0, 2.0], DimensionError, ["y_ref", "length ny = 3"]),
+    ("preview/columns", mpc_plan, np.zeros((4, 2)), DimensionError, ["y_ref", "(T, 3)"]),
+    ("preview/empty", mpc_plan, np.zeros((0, 3)), DimensionError, ["y_ref"]),
+    ("preview/NaN", mpc_plan, [[0.0, np.nan, 0.0]], NonFiniteError, ["y_ref", "finite"]),
+    ("preview/text", mpc_plan, "up", InvalidTypeError, ["y_ref", "string"]),
+    # ---- solver options
+    (
+        "options/pairs/OneStepQP",
+        as_kwargs(one_step),
+        dict(solver_options=[("max_iter", 10)]),
+        InvalidTypeError,
+        ["solver_options", "mapping", "list"],
+    ),
+    ("options/text/MPC", as_kwargs(mpc), dict(solver_options="fast"), InvalidTypeError, ["solver_options", "str"]),
+    ("options/key/MPC", as_kwargs(mpc), dict(solver_options={1: 2}), InvalidTypeError, ["solver_options", "key 1"]),
+    ("options/pairs/make_solver", solver, [("max_iter", 10)], InvalidTypeError, ["options", "mapping"]),
+    # ---- the plant
+    ("plant/PerfectControl", PerfectControl, "paper-c", InvalidTypeError, ["plant must be a perfect_control.Plant"]),
+    ("plant/OneStepQP", OneStepQP, "paper-c", InvalidTypeError, ["plant must be a perfect_control.Plant", "str"]),
+    ("plant/MPC", lambda p: MPC(p, 3), "paper-c", InvalidTypeError, ["plant must be a perfect_control.Plant"]),
+    ("plant/build_one_step_qp", build_one_step_qp, 3.0, InvalidTypeError, ["plant must be", "float"]),
+    ("plant/PredictionModel", PredictionModel, None, InvalidTypeError, ["plant must be", "NoneType"]),
+    (
+        "plant/sparse_qp",
+        lambda p: sparse_qp(p, 3, mpc_weights(PLANT), mpc_bounds(PLANT)),
+        "paper-c",
+        InvalidTypeError,
+        ["plant must be"],
+    ),
+    (
+        "plant/simulate",
+        lambda p: simulate(p, PerfectControl(PLANT), X0, 3),
+        "paper-c",
+        InvalidTypeError,
+        ["plant must be"],
+    ),
+    (
+        "plant/simulate_batch",
+        lambda p: simulate_batch(p, PerfectControl(PLANT), [X0], 3),
+        "paper-c",
+        InvalidTypeError,
+        ["plant must be"],
+    ),
+    (
+        "plant/compare_runs",
+        lambda p: compare_runs(p, {"law": PerfectControl(PLANT)}, X0, 3),
+        "paper-c",
+        InvalidTypeError,
+        ["plant must be"],
+    ),
+]
+
+
+@pytest.mark.parametrize(("make", "bad", "error", "words"), [r[1:] for r in ROWS], ids=[r[0] for r in ROWS])
+def test_each_mistake_raises_its_one_class(make, bad, error, words):
+    with pytest.raises(PerfectControlError) as info:
+        make(bad)
+    assert type(info.value) is error, f"{type(info.value).__name__}: {info.value}"
+    for word in words:
+        assert word in str(info.value), (word, str(info.value))
+
+
+def test_a_nan_setting_is_caught_as_either_family():
+    """``NonFiniteSettingError`` is a ``NonFiniteError`` and an ``InvalidParameterError`` (and a ``ValueError``)."""
+    for make in (one_step, mpc):
+        for catch in (NonFiniteError, InvalidParameterError, ValueError):
+            with pytest.raises(catch):
+                make(u_min=np.nan)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "error"),
+    [
+        (dict(u_min=np.nan), NonFiniteSettingError),
+        (dict(u_max=-np.inf), InvalidParameterError),
+        (dict(u_min=0.5, u_max=0.0), InvalidParameterError),
+        (dict(u_min=[0.0, 0.0]), DimensionError),
+        (dict(u_max=False), InvalidTypeError),
+    ],
+)
+def test_the_one_step_qp_and_mpc_agree_on_input_bounds(kwargs, error):
+    raised = []
+    for make in (one_step, mpc, lambda **kw: input_bounds(kw.get("u_min"), kw.get("u_max"), PLANT.nu)):
+        with pytest.raises(PerfectControlError) as info:
+            make(**kwargs)
+        raised.append(type(info.value))
+    assert raised == [error] * 3
+
+
+def test_as_bounds_accepts_scalars_vectors_columns_and_absent_sides():
+    lo, hi = as_bounds(-1.0, [[1.0], [np.inf], [2.0]], ("lo", "hi"), 3)
+    np.testing.assert_array_equal(lo, [-1.0, -1.0, -1.0])
+    np.testing.assert_array_equal(hi, [1.0, np.inf, 2.0])
+    assert not lo.flags.writeable and not hi.flags.writeable
+    lo, hi = as_bounds(None, np.inf, ("lo", "hi"), 2)
+    assert np.isneginf(lo).all() and np.isposinf(hi).all()
+    lo, hi = as_bounds(0.5, 0.5, ("lo", "hi"), 2)  # an equality is a valid pair
+    np.testing.assert_array_equal(lo, hi)
+
+
+def test_as_weight_forms_and_defaults():
+    np.testing.assert_array_equal(as_weight(None, "W", 2, 0.1), 0.1 * np.eye(2))
+    np.testing.assert_array_equal(as_weight(2, "W", 2, 0.0), 2 * np.eye(2))
+    np.testing.assert_array_equal(as_weight(np.array(3.0), "W", 2, 0.0), 3 * np.eye(2))
+    np.testing.assert_array_equal(as_weight([1, 2], "W", 2, 0.0), np.diag([1.0, 2.0]))
+    W = as_weight([[2.0, 1.0], [1.0, 2.0]], "W", 2, 0.0)
+    assert not W.flags.writeable and np.array_equal(W, W.T)
+
+
+def test_as_preview_holds_a_vector_and_a_short_preview():
+    np.testing.assert_array_equal(as_preview([1.0, 2.0], "r", 3, 2), [[1.0, 2.0]] * 3)
+    np.testing.assert_array_equal(as_preview([[0.0, 0.0], [1.0, 1.0]], "r", 3, 2), [[0, 0], [1, 1], [1, 1]])
+    np.testing.assert_array_equal(as_preview(np.arange(10.0).reshape(5, 2), "r", 2, 2), [[0, 1], [2, 3]])
+    np.testing.assert_array_equal(as_preview([[1.0], [2.0]], "r", 2, 2), [[1.0, 2.0]] * 2)  # a column
+    np.testing.assert_array_equal(as_preview(None, "r", 2, 2), np.zeros((2, 2)))
+
+
+def test_as_solver_options_copies_a_mapping():
+    options = {"max_iter": 10}
+    out = as_solver_options(options)
+    assert out == options and out is not options
+    assert as_solver_options(None) == {}
+
+
+def test_as_plant_returns_the_plant_itself():
+    assert as_plant(PLANT) is PLANT
+    with pytest.raises(InvalidTypeError, match="model must be a perfect_control.Plant, got int"):
+        as_plant(3, "model")
+
+
+def test_the_qp_builders_take_bounds_and_weights_through_the_same_helpers():
+    """mpc_bounds and the condensed QP of a validated setting: bounds as given, frozen."""
+    b = mpc_bounds(PLANT, u_min=-0.1, u_max=[0.1, 0.2, 0.3, np.inf], y_min=None, y_max=1.0)
+    np.testing.assert_array_equal(b.u_max, [0.1, 0.2, 0.3, np.inf])
+    assert np.isneginf(b.y_min).all() and not b.u_min.flags.writeable
+    qp = condensed_qp(PredictionModel(PLANT, 2), mpc_weights(PLANT, R=1e-3), b)
+    assert qp.problem.n_constraints > 0
