@@ -59,8 +59,9 @@ class PredictionModel:
         n, nu, d = p.n, p.nu, p.delay
         A, B, C = ca.DM(p.A), ca.DM(p.B), ca.DM(p.C)
         # MX (matrix-valued nodes): one node per matrix product, so the graph has O(d + N)
-        # nodes and its Jacobians cost O(d + N) sparse sweeps; an SX graph of scalars took
-        # 17 s for n = 20, nu = 30, N = 20 (0.4 s with MX).
+        # nodes and its Jacobians cost O(d + N) sparse sweeps; an SX graph has a node per
+        # scalar operation, O((d + N) n (n + nu)) of them, and is much slower to differentiate
+        # for plants of realistic size.
         x = ca.MX.sym("x", n)
         u_past = ca.MX.sym("u_past", (d - 1) * nu)
         u_future = ca.MX.sym("u_future", N * nu)
