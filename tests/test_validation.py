@@ -122,6 +122,24 @@ ROWS = [
     ("weights/shape", as_kwargs(mpc), dict(Q=np.eye(4)), DimensionError, ["Q", "(3, 3)"]),
     ("weights/bool", as_kwargs(mpc), dict(Q=True), InvalidTypeError, ["Q", "True"]),
     ("weights/text", as_kwargs(mpc), dict(Q="heavy"), InvalidTypeError, ["Q", "string"]),
+    # ---- other numeric settings
+    (
+        "setting/NaN eps/OneStepQP",
+        as_kwargs(one_step),
+        dict(formulation="tikhonov", eps=np.nan),
+        NonFiniteSettingError,
+        ["eps", "finite"],
+    ),
+    ("setting/zero eps/OneStepQP", as_kwargs(one_step), dict(formulation="tikhonov", eps=0), InvalidParameterError, []),
+    (
+        "setting/NaN soft_weight/MPC",
+        as_kwargs(mpc),
+        dict(y_max=1.0, soft_weight=np.nan),
+        NonFiniteSettingError,
+        ["soft_weight"],
+    ),
+    ("setting/NaN tol/PerfectControl", lambda t: PerfectControl(PLANT, tol=t), np.nan, NonFiniteSettingError, ["tol"]),
+    ("setting/horizon 0/MPC", lambda N: MPC(PLANT, N), 0, InvalidParameterError, ["horizon", ">= 1"]),
     # ---- the MPC's reference preview
     ("preview/length", mpc_plan, [1.0, 2.0], DimensionError, ["y_ref", "length ny = 3"]),
     ("preview/columns", mpc_plan, np.zeros((4, 2)), DimensionError, ["y_ref", "(T, 3)"]),

@@ -4,20 +4,19 @@ Everything public validates through these helpers, so that every bad input
 gets the same kind of message (what was expected, what came, how to fix it)
 and the same mistake raises the same class wherever it is made:
 
-=============================================  ===================================
-mistake                                        class
-=============================================  ===================================
-text, complex, objects, ``bool`` bounds         :class:`InvalidTypeError`
-wrong shape or length                          :class:`DimensionError`
-NaN or inf in an array                         :class:`NonFiniteError`
-NaN in a bound, NaN or inf in a weight         :class:`NonFiniteSettingError`
-                                               (a ``NonFiniteError`` and an
-                                               ``InvalidParameterError``)
-a setting out of range (``lo > hi``, an        :class:`InvalidParameterError`
-infinity on the wrong side, a negative or
-asymmetric weight, ``horizon = 0``)
-solver options that are not a mapping          :class:`InvalidTypeError`
-=============================================  ===================================
+- text, complex numbers, objects, a ``bool`` bound or weight, solver
+  options that are not a mapping with string keys, a plant that is not a
+  ``Plant``: :class:`~perfect_control.errors.InvalidTypeError`;
+- a wrong shape or length: :class:`~perfect_control.errors.DimensionError`;
+- NaN or inf in an array of data (states, histories, references):
+  :class:`~perfect_control.errors.NonFiniteError`;
+- NaN in a bound, NaN or inf in a weight or another numeric setting
+  (``eps``, ``soft_weight``, ``tol``):
+  :class:`~perfect_control.errors.NonFiniteSettingError`, which is both a
+  ``NonFiniteError`` and an ``InvalidParameterError``;
+- a setting out of range (``lo > hi``, an infinity on the wrong side of a
+  bound, a negative, asymmetric or indefinite weight, ``horizon = 0``):
+  :class:`~perfect_control.errors.InvalidParameterError`.
 
 The check that an argument is a :class:`~perfect_control.core.plant.Plant`,
 ``as_plant``, lives next to ``Plant`` in :mod:`perfect_control.core.plant`,
@@ -151,12 +150,17 @@ def as_positive_int(value: Any, name: str, minimum: int = 1) -> int:
 
 
 def as_nonnegative_float(value: Any, name: str, *, positive: bool = False) -> float:
-    """Return ``value`` as a finite float >= 0 (> 0 when ``positive``)."""
+    """Return ``value`` as a finite float >= 0 (> 0 when ``positive``).
+
+    NaN and inf raise :class:`NonFiniteSettingError`, other values out of range
+    :class:`InvalidParameterError`, non-numbers :class:`InvalidParameterError`.
+    """
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise InvalidParameterError(f"{name} must be a real number, got {value!r} of type {type(value).__name__}.")
     v = float(value)
     if not np.isfinite(v) or v < 0 or (positive and v == 0):
-        raise InvalidParameterError(f"{name} must be a finite number {'>' if positive else '>='} 0, got {value!r}.")
+        error = InvalidParameterError if np.isfinite(v) else NonFiniteSettingError
+        raise error(f"{name} must be a finite number {'>' if positive else '>='} 0, got {value!r}.")
     return v
 
 
