@@ -61,6 +61,7 @@ from ..errors import InvalidParameterError
 from ..qp.parametric import ParametricQP
 from ..qp.prediction import PredictionModel
 from ..solvers.base import QPProblem
+from .settings import OUTPUT_CONSTRAINT_KINDS as OUTPUT_CONSTRAINT_KINDS  # re-exported
 from .settings import MPCBounds, MPCWeights, mpc_bounds, mpc_weights
 
 __all__ = [
