@@ -54,35 +54,104 @@ def _as_index(idx: np.ndarray) -> slice | np.ndarray:
     return idx
 
 
-def _part(offset: np.ndarray, adds: list, width: int):
-    """The function ``w -> vector`` that makes one of ``q``, ``l``, ``u`` from the product ``w = K theta``.
+def _direct(offset: np.ndarray, adds: list, width: int):
+    """``w, v -> vector`` for a vector that changes in every entry: ``w``, a slice of it, or that plus the offset.
 
-    ``adds`` are pairs ``(entries of the vector, entries of w)``; ``None`` when
-    there is none (the vector does not depend on ``theta``). ``width`` is the
-    length of ``w``. The result is a new array, a slice of ``w`` or ``w`` itself.
+    ``adds`` are pairs ``(entries of the vector, entries of w)``; ``width`` is
+    the length of ``w``. ``None`` when only some entries change (the vector
+    is then scattered into the step's buffer).
     """
-    if not adds:
-        return None
-    offset = _frozen(np.array(offset, dtype=np.float64))  # a copy: the problem's vectors may change
     (entries, source), *more = adds
-    if not more and isinstance(entries, slice) and entries == slice(0, offset.size):  # every entry changes
-        if offset.any():
-            return lambda w: w[source] + offset
-        if source == slice(0, width):
-            return _same
-        return lambda w: w[source]
-
-    def scatter(w: np.ndarray) -> np.ndarray:
-        v = offset.copy()
-        for entries, source in adds:
-            v[entries] += w[source]
-        return v
-
-    return scatter
+    if more or not isinstance(entries, slice) or entries != slice(0, offset.size):
+        return None
+    if offset.any():
+        offset = _frozen(np.array(offset))  # a copy: the problem's vectors may change
+        return lambda w, v: w[source] + offset
+    if source == slice(0, width):
+        return _product
+    return lambda w, v: w[source]
 
 
-def _same(w: np.ndarray) -> np.ndarray:
+def _product(w: np.ndarray, v: np.ndarray | None) -> np.ndarray:
     return w
+
+
+def _in_buffer(start: int, stop: int):
+    """``w, v -> v[start:stop]``: a vector scattered into the step's buffer ``v``."""
+    return lambda w, v: v[start:stop]
+
+
+def _shifted(entries: slice | np.ndarray, by: int) -> slice | np.ndarray:
+    return slice(entries.start + by, entries.stop + by) if isinstance(entries, slice) else entries + by
+
+
+def _merged(adds: list) -> list:
+    """Adjacent slice pairs ``(v[a:b], w[c:d])``, ``(v[b:e], w[d:f])`` as one ``(v[a:e], w[c:f])``."""
+    out: list = []
+    for entries, source in adds:
+        if out and all(isinstance(x, slice) for x in (*out[-1], entries, source)):
+            e0, s0 = out[-1]
+            if e0.stop == entries.start and s0.stop == source.start:
+                out[-1] = (slice(e0.start, entries.stop), slice(s0.start, source.stop))
+                continue
+        out.append((entries, source))
+    return out
+
+
+def _plan(problem: QPProblem, rows: np.ndarray, row_map: np.ndarray):
+    """The product matrix ``K`` of a step, and where each of ``q``, ``l``, ``u`` takes its part of ``w = K theta``.
+
+    Returns ``(K, (q_adds, l_adds, u_adds), same_lu)``: each ``*_adds`` is a
+    list of pairs ``(entries of the vector, entries of w)``; ``same_lu`` says
+    that ``u`` is ``l`` (every row an equality, with one map).
+    """
+    nz, m = problem.n_variables, problem.n_constraints
+    in_q, in_l, in_u = rows < nz, (rows >= nz) & (rows < nz + m), rows >= nz + m
+    rq, rl, ru = rows[in_q], rows[in_l] - nz, rows[in_u] - nz - m
+    Mq, Ml, Mu = row_map[in_q], row_map[in_l], row_map[in_u]
+    # Upper rows with the lower row's map share its product (see the module docstring).
+    at = np.searchsorted(rl, ru)
+    shared = np.zeros(ru.size, dtype=bool)
+    has_l = at < rl.size
+    has_l[has_l] = rl[at[has_l]] == ru[has_l]
+    shared[has_l] = (Mu[has_l] == Ml[at[has_l]]).all(axis=1)
+    own = ~shared
+    K = np.vstack([Mq, Ml, Mu[own]]) if rows.size else np.zeros((0, row_map.shape[1]))
+    a, b = rq.size, rq.size + rl.size
+    q_adds = [(_as_index(rq), slice(0, a))] if rq.size else []
+    l_adds = [(_as_index(rl), slice(a, b))] if rl.size else []
+    u_adds = []
+    if shared.any():
+        u_adds.append((_as_index(ru[shared]), _as_index(a + at[shared])))
+    if own.any():
+        u_adds.append((_as_index(ru[own]), slice(b, b + int(own.sum()))))
+    same_lu = bool(rl.size) and not own.any() and shared.sum() == rl.size and np.array_equal(problem.l, problem.u)
+    return _frozen(K), (q_adds, l_adds, u_adds), same_lu
+
+
+def _parts(problem: QPProblem, adds: tuple, width: int):
+    """``(parts, buffer, buffer_adds)``: for each of ``q``, ``l``, ``u`` a function ``(w, v) -> vector`` (``None``
+    when it never changes), and the buffer ``v`` of the vectors of which only some entries change.
+
+    Such a vector is a slice of one buffer that starts as their offsets and
+    gets its entries of ``w`` added; every other vector is ``w``, a slice of
+    it, or that plus its offset.
+    """
+    parts, offsets, buffer_adds, start = [], [], [], 0
+    for offset, vector_adds in zip((problem.q, problem.l, problem.u), adds):
+        if not vector_adds:
+            parts.append(None)
+            continue
+        direct = _direct(offset, vector_adds, width)
+        if direct is not None:
+            parts.append(direct)
+            continue
+        offsets.append(offset)
+        buffer_adds += [(_shifted(entries, start), source) for entries, source in vector_adds]
+        parts.append(_in_buffer(start, start + offset.size))
+        start += offset.size
+    buffer = _frozen(np.concatenate(offsets)) if offsets else None  # a copy: the problem's vectors may change
+    return tuple(parts), buffer, tuple(_merged(buffer_adds))
 
 
 @dataclass(frozen=True, eq=False)
@@ -109,6 +178,8 @@ class ParametricQP:
     parameter: str = "theta"
     _product: np.ndarray = field(init=False, repr=False)
     _parts: tuple = field(init=False, repr=False)
+    _buffer: np.ndarray | None = field(init=False, repr=False)
+    _buffer_adds: tuple = field(init=False, repr=False)
     _same_lu: bool = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -125,33 +196,13 @@ class ParametricQP:
         setattr_(self, "rows", rows)
         setattr_(self, "row_map", _frozen(row_map))
 
-        in_q, in_l, in_u = rows < nz, (rows >= nz) & (rows < nz + m), rows >= nz + m
-        rq, rl, ru = rows[in_q], rows[in_l] - nz, rows[in_u] - nz - m
-        Mq, Ml, Mu = row_map[in_q], row_map[in_l], row_map[in_u]
-        # Upper rows with the lower row's map share its product (see the module docstring).
-        at = np.searchsorted(rl, ru)
-        shared = np.zeros(ru.size, dtype=bool)
-        has_l = at < rl.size
-        has_l[has_l] = rl[at[has_l]] == ru[has_l]
-        shared[has_l] = (Mu[has_l] == Ml[at[has_l]]).all(axis=1)
-        own = ~shared
-        product = np.vstack([Mq, Ml, Mu[own]]) if rows.size else np.zeros((0, row_map.shape[1]))
-        setattr_(self, "_product", _frozen(product))
-        a, b = rq.size, rq.size + rl.size
-        c = b + int(own.sum())
-        u_adds = []
-        if shared.any():
-            u_adds.append((_as_index(ru[shared]), _as_index(a + at[shared])))
-        if own.any():
-            u_adds.append((_as_index(ru[own]), slice(b, c)))
-        parts = (
-            _part(pr.q, [(_as_index(rq), slice(0, a))] if rq.size else [], c),
-            _part(pr.l, [(_as_index(rl), slice(a, b))] if rl.size else [], c),
-            _part(pr.u, u_adds, c),
-        )
+        product, adds, same_lu = _plan(pr, rows, row_map)
+        parts, buffer, buffer_adds = _parts(pr, adds, product.shape[0])
+        setattr_(self, "_product", product)
         setattr_(self, "_parts", parts)
-        same = bool(rl.size) and not own.any() and shared.sum() == rl.size and np.array_equal(pr.l, pr.u)
-        setattr_(self, "_same_lu", same)
+        setattr_(self, "_buffer", buffer)
+        setattr_(self, "_buffer_adds", buffer_adds)
+        setattr_(self, "_same_lu", same_lu)
 
     @classmethod
     def from_maps(
@@ -206,26 +257,37 @@ class ParametricQP:
         """``(q, l, u)`` at ``theta`` for a solver's update: ``None`` for a vector that never changes.
 
         ``u`` is ``l`` itself when every constraint row is an equality. The
-        arrays are new at every call (or slices of a new array); no
+        arrays are new at every call (or slices of new arrays); no
         validation: ``theta`` has length :attr:`n_parameters`.
         """
         w = self._product.dot(theta)
+        v = self._scatter(w)
         fq, fl, fu = self._parts
-        l = None if fl is None else fl(w)
+        l = None if fl is None else fl(w, v)
         if self._same_lu:
-            return (None if fq is None else fq(w)), l, l
-        return (None if fq is None else fq(w)), l, (None if fu is None else fu(w))
+            return (None if fq is None else fq(w, v)), l, l
+        return (None if fq is None else fq(w, v)), l, (None if fu is None else fu(w, v))
 
     def vectors(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(q, l, u)`` at ``theta``: three distinct new arrays, free to change in place (no validation)."""
         w = self._product.dot(theta)
+        v = self._scatter(w)
         fq, fl, fu = self._parts
         pr = self.problem
-        q = pr.q.copy() if fq is None else fq(w)
-        l = pr.l.copy() if fl is None else fl(w)
+        q = pr.q.copy() if fq is None else fq(w, v)
+        l = pr.l.copy() if fl is None else fl(w, v)
         if self._same_lu:
             return q, l, l.copy()
-        return q, l, (pr.u.copy() if fu is None else fu(w))
+        return q, l, (pr.u.copy() if fu is None else fu(w, v))
+
+    def _scatter(self, w: np.ndarray) -> np.ndarray | None:
+        """The buffer of the vectors of which only some entries change: their offsets plus ``w``."""
+        if self._buffer is None:
+            return None
+        v = self._buffer.copy()
+        for entries, source in self._buffer_adds:
+            v[entries] += w[source]
+        return v
 
     def at(self, theta: np.ndarray) -> QPProblem:
         """The full QP at ``theta``, for one-off solves and inspection."""
