@@ -18,6 +18,9 @@ A step's work is planned once, at construction:
 - one matrix-vector product gives every entry that changes;
 - a vector that changes in every entry and is zero at ``theta = 0`` is a
   slice of that product, with no copy and no addition;
+- the vectors of which only some entries change are slices of one buffer
+  per step: one copy of their values at ``theta = 0``, to which their
+  entries of the product are added (adjacent blocks in one addition);
 - an upper-bound row whose map equals that of its lower-bound row takes the
   lower row's product instead of its own row of it. ``l <= u`` then holds
   exactly wherever ``l_0 <= u_0`` (rounding is monotone) and an equality row
