@@ -53,11 +53,11 @@ def _dense(qp, maps, theta):
 
 
 SHAPES = {
-    "q some, l and u partly shared": {},
+    "q some, l and u partly paired": {},
     "q every entry": dict(q="all"),
     "q constant": dict(q="none"),
     "upper rows of their own": dict(equal_lu=()),
-    "every upper row shared": dict(l_rows=(0, 2, 5), u_rows=(0, 2, 5), equal_lu=(0, 2, 5)),
+    "every upper row paired": dict(l_rows=(0, 2, 5), u_rows=(0, 2, 5), equal_lu=(0, 2, 5)),
     "only l changes": dict(u_rows=(), equal_lu=()),
     "equality rows only": dict(l_rows=(0, 1, 2, 3, 4, 5), u_rows=(0, 1, 2, 3, 4, 5), l_is_u=True),
     "nothing changes": dict(q="none", l_rows=(), u_rows=(), equal_lu=()),
@@ -96,7 +96,7 @@ def test_vectors_are_new_distinct_writable_arrays():
         np.testing.assert_array_equal(l2 + 1.0, l)
 
 
-def test_equality_only_stages_pass_one_array_and_shared_rows_keep_l_le_u_exactly():
+def test_equality_only_stages_pass_one_array_and_paired_rows_keep_l_le_u_exactly():
     rng = np.random.default_rng(7)
     eq, _ = _random_qp(rng, **SHAPES["equality rows only"])
     _, l, u = eq.updates(rng.standard_normal(eq.n_parameters))

@@ -428,7 +428,7 @@ def _output_rows(rows: _RowBlocks, form: _Formulation, bounds: MPCBounds, soft: 
 
 # --------------------------------------------------------------------------- assembly
 def _assemble(form: _Formulation, weights: MPCWeights, bounds: MPCBounds, variant: str) -> MPCQP:
-    """The QP of a formulation: the shared cost and constraint rows on top of its output expression."""
+    """The QP of a formulation: the cost and constraint rows common to both on top of its output expression."""
     if variant not in VARIANTS:
         raise InvalidParameterError(f"variant must be one of {VARIANTS}, got {variant!r}.")
     L = form.layout

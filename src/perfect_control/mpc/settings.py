@@ -2,7 +2,7 @@
 
 :func:`mpc_weights` and :func:`mpc_bounds` turn what a user passes (scalars,
 vectors, matrices, ``None``) into :class:`MPCWeights` and :class:`MPCBounds`,
-through the package's shared validators
+through the package's validators
 (:func:`~perfect_control._validation.as_weight`,
 :func:`~perfect_control._validation.as_bounds`), so that every mistake raises
 the same class here as in the one-step QP.

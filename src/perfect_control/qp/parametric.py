@@ -114,21 +114,21 @@ def _plan(problem: QPProblem, rows: np.ndarray, row_map: np.ndarray):
     Mq, Ml, Mu = row_map[in_q], row_map[in_l], row_map[in_u]
     # Upper rows with the lower row's map share its product (see the module docstring).
     at = np.searchsorted(rl, ru)
-    shared = np.zeros(ru.size, dtype=bool)
+    paired = np.zeros(ru.size, dtype=bool)
     has_l = at < rl.size
     has_l[has_l] = rl[at[has_l]] == ru[has_l]
-    shared[has_l] = (Mu[has_l] == Ml[at[has_l]]).all(axis=1)
-    own = ~shared
+    paired[has_l] = (Mu[has_l] == Ml[at[has_l]]).all(axis=1)
+    own = ~paired
     K = np.vstack([Mq, Ml, Mu[own]]) if rows.size else np.zeros((0, row_map.shape[1]))
     a, b = rq.size, rq.size + rl.size
     q_adds = [(_as_index(rq), slice(0, a))] if rq.size else []
     l_adds = [(_as_index(rl), slice(a, b))] if rl.size else []
     u_adds = []
-    if shared.any():
-        u_adds.append((_as_index(ru[shared]), _as_index(a + at[shared])))
+    if paired.any():
+        u_adds.append((_as_index(ru[paired]), _as_index(a + at[paired])))
     if own.any():
         u_adds.append((_as_index(ru[own]), slice(b, b + int(own.sum()))))
-    same_lu = bool(rl.size) and not own.any() and shared.sum() == rl.size and np.array_equal(problem.l, problem.u)
+    same_lu = bool(rl.size) and not own.any() and paired.sum() == rl.size and np.array_equal(problem.l, problem.u)
     return _frozen(K), (q_adds, l_adds, u_adds), same_lu
 
 
