@@ -82,7 +82,7 @@ from .._validation import as_positive_int
 from ..core._step_inputs import is_exact_finite
 from ..core.inverses import numerical_rank, pinv, singular_values
 from ..core.law import PerfectControl
-from ..core.plant import Plant
+from ..core.plant import Plant, as_plant
 from ..core.simulate import _closed_loop
 from ..errors import InvalidParameterError, InvalidTypeError, PerfectControlError, SolverError
 from .report import AgreementReport, AgreementRow
@@ -314,8 +314,7 @@ def _row(
 
 
 def _check_inputs(plant, controllers, reference, tolerance):
-    if not isinstance(plant, Plant):
-        raise InvalidTypeError(f"plant must be a perfect_control.Plant, got {type(plant).__name__}.")
+    as_plant(plant)
     if not isinstance(controllers, Mapping) or not controllers:
         raise InvalidParameterError(
             "controllers must be a non-empty mapping {name: controller}, "
