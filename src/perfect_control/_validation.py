@@ -45,6 +45,7 @@ __all__ = [
     "as_weight",
     "as_preview",
     "as_solver_options",
+    "read_only",
 ]
 
 
@@ -364,3 +365,10 @@ def as_solver_options(options: Any, name: str = "solver_options") -> dict[str, A
     if bad:
         raise InvalidTypeError(f"{name} must have option names (str) as keys, got the key {bad[0]!r}.")
     return dict(options)
+
+
+def read_only(value: Any) -> np.ndarray:
+    """A C-contiguous float64 copy of ``value`` that cannot be written to (the data of a built object)."""
+    out = np.array(value, dtype=np.float64, order="C")
+    out.setflags(write=False)
+    return out

@@ -16,7 +16,7 @@ from functools import cached_property
 
 import numpy as np
 
-from .._validation import as_history, as_matrix, as_positive_int, as_vector
+from .._validation import as_history, as_matrix, as_positive_int, as_vector, read_only
 from ..errors import DimensionError, InvalidParameterError, InvalidTypeError
 
 __all__ = ["Plant", "as_plant"]
@@ -144,7 +144,7 @@ class Plant:
     @cached_property
     def CB(self) -> np.ndarray:
         """The matrix ``M = C B`` (ny x nu) that the perfect control law inverts."""
-        return _frozen(self.C @ self.B)
+        return read_only(self.C @ self.B)
 
     @cached_property
     def free_response_matrices(self) -> tuple[np.ndarray, np.ndarray]:
@@ -159,7 +159,7 @@ class Plant:
             powers.append(powers[-1] @ self.A)
         Phi = self.C @ powers[d]
         H = np.hstack([self.C @ powers[p] @ self.B for p in range(1, d)]) if d > 1 else np.zeros((self.ny, 0))
-        return _frozen(Phi), _frozen(H)
+        return read_only(Phi), read_only(H)
 
     def check_state(self, x) -> np.ndarray:
         """Validate a state vector (length n, finite) and return it as floats."""
@@ -290,7 +290,3 @@ def _require_discrete_time(sys, kind: str) -> None:
         raise InvalidParameterError(f"the {kind} is continuous time (dt = 0); the plant is discrete. {hint}")
 
 
-def _frozen(a: np.ndarray) -> np.ndarray:
-    a = np.ascontiguousarray(a, dtype=np.float64)
-    a.setflags(write=False)
-    return a

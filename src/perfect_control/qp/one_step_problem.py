@@ -60,7 +60,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from .._validation import as_bounds, as_nonnegative_float
+from .._validation import as_bounds, as_nonnegative_float, read_only
 from ..core.inverses import least_squares_left_inverse, rank_factorization
 from ..core.plant import Plant, as_plant
 from ..errors import InvalidParameterError
@@ -90,10 +90,6 @@ FORMULATIONS: dict[str, str] = {
 DEFAULT_TIKHONOV_EPS = 1e-6
 
 
-def _frozen(a) -> np.ndarray:
-    a = np.array(a, dtype=np.float64)
-    a.setflags(write=False)
-    return a
 
 
 @dataclass(frozen=True)
@@ -167,10 +163,10 @@ def input_bounds(u_min, u_max, nu: int) -> tuple[np.ndarray, np.ndarray]:
 def _problem(P, q, A, l, u) -> QPProblem:
     return QPProblem(
         P=sp.csc_matrix(np.asarray(P, dtype=np.float64)),
-        q=_frozen(q),
+        q=read_only(q),
         A=sp.csc_matrix(np.asarray(A, dtype=np.float64)),
-        l=_frozen(l),
-        u=_frozen(u),
+        l=read_only(l),
+        u=read_only(u),
     )
 
 
@@ -266,10 +262,10 @@ def build_one_step_qp(
     return OneStepProblem(
         formulation=formulation,
         stages=stages,
-        M=_frozen(M),
-        F=_frozen(F),
-        G=_frozen(G),
-        residual_map=_frozen(W),
+        M=read_only(M),
+        F=read_only(F),
+        G=read_only(G),
+        residual_map=read_only(W),
         u_min=lo,
         u_max=hi,
         eps=weight,

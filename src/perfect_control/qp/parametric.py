@@ -38,16 +38,13 @@ from functools import cached_property
 
 import numpy as np
 
+from .._validation import read_only
 from ..errors import DimensionError
 from ..solvers.contract import QPProblem
 
 __all__ = ["ParametricQP"]
 
 
-def _frozen(a) -> np.ndarray:
-    a = np.ascontiguousarray(a, dtype=np.float64)
-    a.setflags(write=False)
-    return a
 
 
 def _as_index(idx: np.ndarray) -> slice | np.ndarray:
@@ -68,7 +65,7 @@ def _direct(offset: np.ndarray, adds: list, width: int):
     if more or not isinstance(entries, slice) or entries != slice(0, offset.size):
         return None
     if offset.any():
-        offset = _frozen(np.array(offset))  # a copy: the problem's vectors may change
+        offset = read_only(offset)  # a copy: the problem's vectors may change
         return lambda w, v: w[source] + offset
     if source == slice(0, width):
         return _product
@@ -129,7 +126,7 @@ def _plan(problem: QPProblem, rows: np.ndarray, row_map: np.ndarray):
     if own.any():
         u_adds.append((_as_index(ru[own]), slice(b, b + int(own.sum()))))
     same_lu = bool(rl.size) and not own.any() and paired.sum() == rl.size and np.array_equal(problem.l, problem.u)
-    return _frozen(K), (q_adds, l_adds, u_adds), same_lu
+    return read_only(K), (q_adds, l_adds, u_adds), same_lu
 
 
 def _parts(problem: QPProblem, adds: tuple, width: int):
@@ -153,7 +150,7 @@ def _parts(problem: QPProblem, adds: tuple, width: int):
         buffer_adds += [(_shifted(entries, start), source) for entries, source in vector_adds]
         parts.append(_in_buffer(start, start + offset.size))
         start += offset.size
-    buffer = _frozen(np.concatenate(offsets)) if offsets else None  # a copy: the problem's vectors may change
+    buffer = read_only(np.concatenate(offsets)) if offsets else None  # a copy: the problem's vectors may change
     return tuple(parts), buffer, tuple(_merged(buffer_adds))
 
 
@@ -197,7 +194,7 @@ class ParametricQP:
         rows.setflags(write=False)
         setattr_ = object.__setattr__
         setattr_(self, "rows", rows)
-        setattr_(self, "row_map", _frozen(row_map))
+        setattr_(self, "row_map", read_only(row_map))
 
         product, adds, same_lu = _plan(pr, rows, row_map)
         parts, buffer, buffer_adds = _parts(pr, adds, product.shape[0])
@@ -226,13 +223,13 @@ class ParametricQP:
     def base(self) -> np.ndarray:
         """``[q; l; u]`` at ``theta = 0``."""
         pr = self.problem
-        return _frozen(np.concatenate([pr.q, pr.l, pr.u]))
+        return read_only(np.concatenate([pr.q, pr.l, pr.u]))
 
     def _dense(self, start: int, size: int) -> np.ndarray:
         out = np.zeros((size, self.n_parameters))
         sel = (self.rows >= start) & (self.rows < start + size)
         out[self.rows[sel] - start] = self.row_map[sel]
-        return _frozen(out)
+        return read_only(out)
 
     @cached_property
     def q_map(self) -> np.ndarray:

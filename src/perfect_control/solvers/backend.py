@@ -114,16 +114,6 @@ class BackendSolver(QPSolver):
         self._A_general = sp.csr_matrix(problem.A)[self._general]
         self._setup(dict(options or {}))
 
-    @property
-    def primal_tolerance(self) -> float:
-        """The accepted constraint violation, relative to ``max(1, ||Az||_inf)``, that :attr:`checker` applies."""
-        return self.checker.primal_tolerance
-
-    @property
-    def dual_tolerance(self) -> float:
-        """The accepted error of ``z`` implied by the KKT residuals, that :attr:`checker` applies."""
-        return self.checker.dual_tolerance
-
     @classmethod
     @abstractmethod
     def available(cls) -> tuple[str, ...]:

@@ -104,9 +104,24 @@ class QPSolution:
 
 
 class QPSolver(ABC):
-    """A solver set up once for a problem's matrices; :meth:`solve` updates only vectors."""
+    """A solver set up once for a problem's matrices; :meth:`solve` updates only vectors.
+
+    Every adapter owns a :attr:`checker` (a :class:`~perfect_control.solvers.checker.AnswerChecker`)
+    that judges each answer from the returned point and builds its record.
+    """
 
     name: str
+    checker: Any
+
+    @property
+    def primal_tolerance(self) -> float:
+        """The accepted constraint violation, relative to ``max(1, ||Az||_inf)``, that :attr:`checker` applies."""
+        return self.checker.primal_tolerance
+
+    @property
+    def dual_tolerance(self) -> float:
+        """The accepted error of ``z`` implied by the KKT residuals, that :attr:`checker` applies."""
+        return self.checker.dual_tolerance
 
     @abstractmethod
     def solve(

@@ -234,16 +234,6 @@ class OSQPSolver(QPSolver):
             self._P_pinv = (V * np.where(keep, 1.0 / np.where(keep, w, 1.0), 0.0)) @ V.T
             checker.seed_curvature(w)
 
-    @property
-    def primal_tolerance(self) -> float:
-        """The accepted constraint violation, relative to ``max(1, ||Az||_inf)``, that :attr:`checker` applies."""
-        return self.checker.primal_tolerance
-
-    @property
-    def dual_tolerance(self) -> float:
-        """The accepted error of ``z`` implied by the KKT residuals, that :attr:`checker` applies."""
-        return self.checker.dual_tolerance
-
     def solve(self, q=None, l=None, u=None) -> QPSolution:
         """Update the given vectors (OSQP ``update``), solve warm started from the last answer.
 
