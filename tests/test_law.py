@@ -66,7 +66,7 @@ def test_constant_reference_settles_at_its_projection_not_at_itself(example):
     assert np.abs(traj.y[d:] - projection).max() <= 1e-12
     # Theorem 1: the reference itself is not reached
     assert np.abs(traj.y[d:] - y_ref).max() > 1e-3
-    # x(k+d) = C_0^L y_ref (DESIGN.md)
+    # x(k+d) = C_0^L y_ref (the settled state under the theorem conditions)
     assert np.allclose(traj.x[d:], np.linalg.pinv(plant.C) @ y_ref, atol=1e-12)
     assert np.allclose(traj.y_ref, np.tile(y_ref, (STEPS + 1, 1)))
 

@@ -22,7 +22,7 @@ TOL = {
     # The MPC QP (OSQP, package defaults) against the closed-form Tikhonov input: measured <= 1e-10 for
     # eps >= 1e-6 (the adapter's tolerances are 1e-10 and its answer is refined on the KKT system).
     "tikhonov_qp": 1e-8,
-    # The minimum-norm one-step QP against the law: issue 3's requirement.
+    # The minimum-norm one-step QP against the law: the exact formulation's tolerance.
     "min_norm": 1e-7,
 }
 

@@ -95,7 +95,7 @@ def test_normal_equations_have_dependent_rows_and_the_same_solution(plant):
     (stage,) = pr.stages
     P, A = stage.problem.P.toarray(), stage.problem.A.toarray()
     assert A.shape == (plant.nu, plant.nu)
-    assert np.linalg.matrix_rank(A) == pr.rank < plant.nu  # dependent rows: the trap of DESIGN §1
+    assert np.linalg.matrix_rank(A) == pr.rank < plant.nu  # dependent rows: the trap of the normal equations
     np.testing.assert_allclose(A, pr.M.T @ pr.M, rtol=0, atol=TOL["data"])
     law = PerfectControl(plant)
     p, (x, u_past, y_ref) = _parameter(plant, 1)
