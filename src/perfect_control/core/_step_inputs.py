@@ -44,6 +44,12 @@ class StepInputBuffer:
     ``vec(u_past) = [u(k-1); ...; u(k-d+1)]`` (newest first); ``y_ref=None``
     means zero. :meth:`fill` returns the buffer itself: use (or copy) it
     before the next call.
+
+    Copies and pickles are rebuilt from the plant (:meth:`__reduce__`): the
+    step views ``_x``, ``_u``, ``_r`` must be views of the copy's own
+    ``array``, which a member-by-member copy would break (the copy's
+    :meth:`fill` would write into orphaned arrays while ``array`` stays put).
+    The contents are scratch, overwritten by every :meth:`fill`, and not carried.
     """
 
     __slots__ = ("plant", "array", "_x", "_u", "_r")
@@ -56,6 +62,9 @@ class StepInputBuffer:
         self._x = self.array[:n]
         self._u = self.array[n:nz].reshape(d - 1, nu)  # a view: rows are u(k-1), ..., u(k-d+1)
         self._r = self.array[nz:]
+
+    def __reduce__(self):
+        return StepInputBuffer, (self.plant,)
 
     def fill(self, x, u_past=None, y_ref=None) -> np.ndarray:
         """Validate and stack the step's inputs; raises the plant's errors on bad input."""

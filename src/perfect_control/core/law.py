@@ -16,6 +16,8 @@ C A^{d-1} B]``, and the closed loop is ``z(k+1) = (A_z - B_z K) z(k)``; for
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 
 from .._validation import as_matrix
@@ -49,6 +51,12 @@ class PerfectControl:
     -----
     All gains are computed here, once. :meth:`control` costs one
     matrix-vector product with the precomputed ``[-K, X]``.
+
+    The law survives :mod:`pickle`, cloudpickle, :func:`copy.deepcopy` and
+    :func:`copy.copy` (which is a deep copy): the copy gives the same inputs
+    to the last bit, its step buffer its own
+    (:class:`~perfect_control.core._step_inputs.StepInputBuffer` is rebuilt
+    from the plant).
     """
 
     def __init__(self, plant: Plant, inverse="pinv", tol: float | None = None) -> None:
@@ -166,6 +174,11 @@ class PerfectControl:
             if np.linalg.norm(P, 2) <= rtol * scale**m:
                 return m
         return None
+
+    def __copy__(self) -> PerfectControl:
+        """An independent controller: ``copy.copy`` is ``copy.deepcopy``
+        (no step buffer is shared)."""
+        return copy.deepcopy(self)
 
     def __repr__(self) -> str:
         return f"PerfectControl({self.plant!r})"

@@ -30,6 +30,7 @@ see :mod:`perfect_control.mpc.relations`.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Any
@@ -232,6 +233,18 @@ class MPC:
         different inputs. Add a small ``R`` or ``R_delta``, or use
         :func:`perfect_control.mpc.relations.minimum_norm_limit` for the
         minimum-norm tie-break of the one-step problem.
+
+    Copies and pickles
+        :mod:`pickle`, cloudpickle, :func:`copy.deepcopy` and :func:`copy.copy`
+        (a deep copy) give an independent controller: the remembered last
+        input (``d = 1``), :attr:`last_plan` and :attr:`last_record` are
+        carried as data, the solvers are set up again where they are loaded
+        with their warm start carried (see
+        :class:`~perfect_control.solvers.contract.QPSolver`; where OSQP's ADMM
+        state restarts, the solver's ``restored`` and the status of the copy's
+        first record say so, and the inputs agree within the solver's
+        accuracy). An :class:`MPCPlan` round-trips with its data, and computes
+        ``y``, ``cost`` and ``violation`` as the original does.
 
     Attributes
     ----------
@@ -462,6 +475,11 @@ class MPC:
         if self.plant.delay == 1:
             self._u_last = u
         return u
+
+    def __copy__(self) -> MPC:
+        """An independent controller: ``copy.copy`` is ``copy.deepcopy``
+        (no solver, warm start or remembered input is shared)."""
+        return copy.deepcopy(self)
 
     def __repr__(self) -> str:
         return (

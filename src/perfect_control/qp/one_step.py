@@ -22,6 +22,8 @@ started).
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 
 from .._validation import as_solver_options
@@ -81,6 +83,17 @@ class OneStepQP:
         The records of the last step, one per stage (two when lexicographic).
     history:
         ``last_records`` of every step so far (failed steps included).
+
+    Copies and pickles
+        :mod:`pickle`, cloudpickle, :func:`copy.deepcopy` and :func:`copy.copy`
+        (a deep copy) give an independent controller with the history and
+        records carried as data and each solver set up again where it is
+        loaded, warm start carried (see
+        :class:`~perfect_control.solvers.contract.QPSolver`). Where a solver
+        cannot continue exactly (OSQP's ADMM state restarts), its ``restored``
+        attribute and the status of the copy's first record say so; the copy's
+        answers then agree with the original's within the solver's accuracy,
+        not necessarily to the last bit.
 
     Raises
     ------
@@ -198,6 +211,11 @@ class OneStepQP:
         """``y(k+d) = f(k) + C B u(k)`` under this controller's input."""
         u = self.control(x, u_past, y_ref)
         return self.plant.free_response(x, u_past) + self.problem.M @ u
+
+    def __copy__(self) -> OneStepQP:
+        """An independent controller: ``copy.copy`` is ``copy.deepcopy``
+        (no solver, warm start, step buffer or history is shared)."""
+        return copy.deepcopy(self)
 
     def __repr__(self) -> str:
         bounds = ", bounded" if self._bounded else ""

@@ -170,6 +170,11 @@ class ParametricQP:
         What ``theta`` is, in words.
 
     Build one from dense maps with :meth:`from_maps`.
+
+    Copies and pickles carry ``(problem, rows, row_map, parameter)`` and plan
+    the step again (:meth:`__reduce__`): the plan's functions are closures,
+    which :mod:`pickle` cannot store, and the plan is a pure function of those
+    four, so the copy computes the same vectors to the last bit.
     """
 
     problem: QPProblem
@@ -203,6 +208,9 @@ class ParametricQP:
         setattr_(self, "_buffer", buffer)
         setattr_(self, "_buffer_adds", buffer_adds)
         setattr_(self, "_same_lu", same_lu)
+
+    def __reduce__(self):
+        return type(self), (self.problem, self.rows, self.row_map, self.parameter)
 
     @classmethod
     def from_maps(

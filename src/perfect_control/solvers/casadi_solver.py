@@ -134,7 +134,6 @@ class CasadiSolver(BackendSolver):
         self.plugin = plugin
         n = problem.n_variables
         A_general = self._A_general
-        P = sp.csc_matrix(problem.P)
         opts = _merge({**_COMMON, **CASADI_DEFAULTS.get(plugin, {})}, options)
         if plugin == "hpipm":
             opts = {"N": 0, "nx": [n], "nu": [0], "ng": [A_general.shape[0]], **opts}
@@ -144,15 +143,39 @@ class CasadiSolver(BackendSolver):
                 opts["printLevel"] = "medium"
         self.options = opts
         try:
-            with silenced(not verbose):
-                self._conic = ca.conic("qp", plugin, {"h": _sparsity(P), "a": _sparsity(A_general)}, opts)
+            self._build()
         except RuntimeError as exc:
             raise SolverError(f"{self.name} refused the problem at setup: {_first_line(exc)}") from None
-        self._H = _dm(P)
-        self._Ag = _dm(A_general)
         self._x0 = np.zeros(n)
         self._lam_a0 = np.zeros(A_general.shape[0])
         self._lam_x0 = np.zeros(n)
+
+    def _build(self) -> None:
+        """The conic function and the matrices it is called with (CasADi objects, one set per process)."""
+        P = sp.csc_matrix(self.problem.P)
+        pattern = {"h": _sparsity(P), "a": _sparsity(self._A_general)}
+        with silenced(not self.verbose):
+            self._conic = ca.conic("qp", self.plugin, pattern, self.options)
+        self._H = _dm(P)
+        self._Ag = _dm(self._A_general)
+
+    # ------------------------------------------------------------ copies and pickles
+    _handles = ("_conic", "_H", "_Ag")
+
+    def _restore(self, point) -> str:
+        """The conic function built again; the warm start ``(x0, lam_a0, lam_x0)`` is data, carried as it is.
+
+        Each solve passes that warm start to the plugin; what a plugin keeps inside CasADi's memory
+        between calls (OSQP's ADMM state, for one) restarts, which :attr:`restored` says once a solve
+        has given a warm start to carry.
+        """
+        self._build()
+        if not (self._x0.any() or self._lam_a0.any() or self._lam_x0.any()):
+            return ""
+        return (
+            f"{self.name} set up again by a copy or unpickling: warm started from the carried last answer "
+            "(state kept inside the plugin restarted)"
+        )
 
     def solve(self, q=None, l=None, u=None) -> QPSolution:
         """Solve with the given vectors, warm started from the previous solution."""

@@ -15,12 +15,15 @@ is the business of :mod:`~perfect_control.solvers.checks`.
 
 from __future__ import annotations
 
+import copy
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
+
+from ..errors import SolverError
 
 __all__ = [
     "QPProblem",
@@ -73,7 +76,9 @@ class SolveRecord:
     dual_residual: the stationarity residual ``||P z + q + A' y||_inf`` — the solver's own
         (OSQP's unscaled ``dual_res``) or computed from the returned duals; ``nan`` without duals.
     solve_time: wall time of the solve call, seconds (refinements and re-solves included).
-    raw: the solver's raw result object, for inspection.
+    raw: the solver's raw result object, for inspection. Copies and pickles carry it as it is, except an
+        exception a backend raised, which they carry as ``{"error": <type name>, "message": <text>}`` (an
+        exception of a solver library need not survive unpickling).
     error_estimate: the error ``||z - z*||`` the residuals imply through the curvature of ``P``
         (see :class:`~perfect_control.solvers.checks.AnswerChecker`); ``nan`` when it cannot be
         bounded (non-unique minimiser, no duals, or a failed solve).
@@ -93,6 +98,16 @@ class SolveRecord:
     error_estimate: float = float("nan")
     rejection: str = ""
 
+    def __reduce__(self):
+        values = [getattr(self, f.name) for f in fields(self)]
+        if isinstance(self.raw, BaseException):
+            values[8] = {"error": type(self.raw).__name__, "message": str(self.raw)}
+        return type(self), tuple(values)
+
+
+def _noted(record: SolveRecord, note: str) -> SolveRecord:
+    return replace(record, status=f"{record.status}; {note}")
+
 
 @dataclass(frozen=True)
 class QPSolution:
@@ -108,10 +123,64 @@ class QPSolver(ABC):
 
     Every adapter owns a :attr:`checker` (a :class:`~perfect_control.solvers.checker.AnswerChecker`)
     that judges each answer from the returned point and builds its record.
+
+    Copies and pickles
+        A solver survives :func:`copy.copy`, :func:`copy.deepcopy`, :mod:`pickle` and cloudpickle: the
+        copy carries the problem, options, tolerances, ``verbose``, the checker with the current vectors,
+        and the warm-start point, and sets the solver library's objects (:attr:`_handles`) up again
+        (:meth:`_restore`), once, when it is loaded. ``copy.copy`` is a deep copy: two solvers never share
+        a workspace or a warm start. Where the copy cannot continue exactly as the original would (OSQP:
+        its ADMM step size, scaling and iterates restart from the carried answer), :attr:`restored` says
+        so and the record of the copy's first solve has it appended to its status
+        (``"...; <restored>"``); every later solve is the solver's own. ``restored`` is ``""`` for a
+        solver set up by :func:`~perfect_control.solvers.make_solver` and for a copy that continues
+        exactly (no handle, or the whole warm start passed as data at every solve).
     """
 
     name: str
     checker: Any
+    #: Attributes holding the solver library's process-local objects: not copied, set up again on load.
+    _handles: tuple[str, ...] = ()
+    #: What a copy did differently from the original (see the class docstring); ``""`` when nothing.
+    restored: str = ""
+
+    def _warm_point(self) -> Any:
+        """The warm-start state a copy carries beyond the instance's data (``None``: nothing more)."""
+        return None
+
+    def _restore(self, point: Any) -> str:
+        """Set :attr:`_handles` up again from the carried data; return what differs from the original."""
+        return ""
+
+    def __getstate__(self) -> dict:
+        state = {k: v for k, v in self.__dict__.items() if k not in self._handles and k != "solve"}
+        pending = state.pop("_pending", None)  # a copy of a copy not solved since: carry the same point
+        state["_carried"] = pending[0] if pending is not None else self._warm_point()
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        carried = state.pop("_carried", None)
+        self.__dict__.update(state)
+        note = self._restore(carried)
+        self.restored = note
+        if note:  # the next solve's record says so (an instance attribute over the class's solve, once)
+            self._pending = (carried, note)
+            self.solve = self._first_solve_after_restore
+
+    def __copy__(self) -> QPSolver:
+        return copy.deepcopy(self)
+
+    def _first_solve_after_restore(self, q=None, l=None, u=None) -> QPSolution:
+        note = self._pending[1]
+        del self.solve  # from now on the class's own solve, with no extra work per step
+        self._pending = None
+        try:
+            solution = type(self).solve(self, q, l, u)
+        except SolverError as exc:
+            if exc.record is not None:
+                exc.record = _noted(exc.record, note)
+            raise
+        return replace(solution, record=_noted(solution.record, note))
 
     @property
     def primal_tolerance(self) -> float:

@@ -70,6 +70,11 @@ class PublicCalls:
     __slots__ = ("_osqp", "_result")
     direct = False
 
+    @property
+    def last(self) -> Any:
+        """The result of the last solve, ``None`` before the first."""
+        return self._result
+
     def __init__(self, solver: osqp.OSQP) -> None:
         self._osqp = solver
         self._result: Any = None

@@ -92,7 +92,7 @@ from .checker import AnswerChecker, Assessment
 from .checks import primal_violation
 from .contract import QPProblem, QPSolution, QPSolver, SolveRecord
 from .kkt import KKTPoint
-from .osqp_shim import osqp_calls
+from .osqp_shim import PublicCalls, osqp_calls
 from .silence import silenced
 
 __all__ = ["OSQP_DEFAULTS", "OSQP_FIRST_PASS", "OSQPSolver"]
@@ -118,6 +118,8 @@ OSQP_DEFAULTS: dict[str, Any] = {
 OSQP_FIRST_PASS: dict[str, Any] = {"eps_abs": 1e-4, "eps_rel": 1e-4, "check_termination": 5, "polish_refine_iter": 3}
 
 _SOLVED = osqp.SolverStatus.OSQP_SOLVED
+_UNSOLVED = osqp.SolverStatus.OSQP_UNSOLVED
+_ANSWERED = (_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE, osqp.SolverStatus.OSQP_MAX_ITER_REACHED)
 _PRIMAL_INFEASIBLE = (osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE, osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE)
 # OSQP 1.x polish status: 1 success, 0 not performed, -1 failed, -2 linear-system error, 2 no active set.
 _POLISH_TEXT = {
@@ -208,23 +210,12 @@ class OSQPSolver(QPSolver):
         )
         self._accurate = {k: settings[k] for k in self.first_pass or ()}
         self._own_residual = not settings.get("scaled_termination", False)
-        self._osqp = osqp.OSQP()
-        self._quiet = silenced(not verbose, fds=())  # OSQP's Python build prints through sys.stdout
         try:
-            with silenced(not verbose):
-                self._osqp.setup(
-                    sp.triu(problem.P, format="csc"),
-                    checker.q,
-                    sp.csc_matrix(problem.A),
-                    checker.l,
-                    checker.u,
-                    **{**settings, **(self.first_pass or {})},
-                )
+            self._set_up()
         except ValueError as exc:  # unknown setting names
             raise InvalidParameterError(f"OSQP refused the options {options!r}: {exc}") from None
         except osqp.OSQPException as exc:  # e.g. a non-convex P
             raise SolverError(f"{name} refused the problem at setup (OSQP error {exc.args}).") from None
-        self._calls = osqp_calls(self._osqp)  # the per-step calls (compiled object or public API)
         n = problem.n_variables
         self._P_pinv = None
         if 0 < n <= _REFINE_MAX_VARIABLES:  # one eigendecomposition: P^+ and, without equality rows, mu
@@ -233,6 +224,53 @@ class OSQPSolver(QPSolver):
             keep = np.abs(w) > n * np.finfo(np.float64).eps * np.abs(w).max(initial=0.0)
             self._P_pinv = (V * np.where(keep, 1.0 / np.where(keep, w, 1.0), 0.0)) @ V.T
             checker.seed_curvature(w)
+
+    def _set_up(self) -> None:
+        """OSQP's workspace for the problem with the checker's current vectors, at the first-pass settings."""
+        checker, problem = self.checker, self.problem
+        self._osqp = osqp.OSQP()
+        self._quiet = silenced(not self.verbose, fds=())  # OSQP's Python build prints through sys.stdout
+        with silenced(not self.verbose):
+            self._osqp.setup(
+                sp.triu(problem.P, format="csc"),
+                checker.q,
+                sp.csc_matrix(problem.A),
+                checker.l,
+                checker.u,
+                **{**self.settings, **(self.first_pass or {})},
+            )
+        self._calls = osqp_calls(self._osqp)  # the per-step calls (compiled object or public API)
+
+    # ------------------------------------------------------------ copies and pickles
+    _handles = ("_osqp", "_calls", "_quiet")
+
+    def _warm_point(self) -> tuple | None:
+        """OSQP's last answer ``(x, y)``, ``"cold"`` after a solve without one, ``None`` before any solve.
+
+        This is OSQP's own solution, which after a step refined by the adapter (a Newton step, a KKT
+        solve) is the point before the refinement; a copy warm starts from it.
+        """
+        if isinstance(self._calls, PublicCalls) and self._calls.last is None:
+            return None
+        x, y, info = self._calls.result()
+        if info.status_val == _UNSOLVED:
+            return None
+        if info.status_val in _ANSWERED and np.isfinite(x).all() and np.isfinite(y).all():
+            return np.array(x), np.array(y)
+        return "cold"
+
+    def _restore(self, point) -> str:
+        """OSQP set up again with the current vectors; warm started from the carried answer, if any."""
+        self._set_up()
+        if point is None:  # the original had not solved yet: the copy is what it is
+            return ""
+        if isinstance(point, str):
+            return f"{self.name} set up again by a copy or unpickling: cold start (the last solve gave no answer)"
+        self._osqp.warm_start(x=point[0], y=point[1])
+        return (
+            f"{self.name} set up again by a copy or unpickling: warm started from the last answer "
+            "(ADMM's step size, scaling and iterates restarted)"
+        )
 
     def solve(self, q=None, l=None, u=None) -> QPSolution:
         """Update the given vectors (OSQP ``update``), solve warm started from the last answer.
