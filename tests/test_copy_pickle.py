@@ -21,7 +21,7 @@ import pytest
 
 from perfect_control import MPC, OneStepQP, PerfectControl, available_solvers, paper_example, simulate
 from perfect_control.core.random_plants import random_plant, rank_deficient_plant
-from perfect_control.errors import SolverError
+from perfect_control.errors import InfeasibleError, SolverError
 from perfect_control.solvers import expected_accuracy
 from perfect_control.solvers.contract import SolveRecord
 
@@ -57,10 +57,7 @@ def _weighted_right_inverse(plant):
 
 
 def _law_right(plant):
-    X = _weighted_right_inverse(plant)
-    if X is None:
-        pytest.skip("no right inverse: rank CB < ny")
-    return PerfectControl(plant, inverse=X)
+    return PerfectControl(plant, inverse=_weighted_right_inverse(plant))
 
 
 def _casadi(make):
@@ -140,10 +137,19 @@ def _tolerance(ctrl) -> float:
     return expected_accuracy(ctrl.solver_name).value
 
 
+#: (plant, controller) pairs: a user right inverse exists only where rank CB = ny, so the law with one is
+#: paired with those plants only (the others have none to pass: PerfectControl refuses it, tested elsewhere).
+PAIRS = [
+    (plant_name, controller)
+    for plant_name in PLANTS
+    for controller in CONTROLLERS
+    if controller != "law-right-inverse" or _weighted_right_inverse(PLANTS[plant_name]) is not None
+]
+
+
 @pytest.mark.parametrize("phase", ["fresh", "after-steps"])
 @pytest.mark.parametrize("mode", list(MODES))
-@pytest.mark.parametrize("controller", list(CONTROLLERS))
-@pytest.mark.parametrize("plant_name", list(PLANTS))
+@pytest.mark.parametrize("plant_name,controller", PAIRS)
 def test_copy_answers_as_the_original(plant_name, controller, mode, phase):
     plant = PLANTS[plant_name]
     ctrl = CONTROLLERS[controller](plant)
@@ -314,3 +320,13 @@ def test_joblib_loky_over_prebuilt_controllers_matches_the_serial_run():
         else:
             tol = expected_accuracy(ctrl.solver_name).value
             assert np.abs(b.u - a.u).max() <= tol * max(1.0, float(np.abs(a.u).max()))
+
+
+@pytest.mark.parametrize("mode", ["pickle", "cloudpickle", "deepcopy"])
+def test_a_solver_error_arrives_with_its_record(mode):
+    """An error raised in a worker must keep what the solver said: its record and its status."""
+    record = SolveRecord("osqp", "primal infeasible", False, 7, 0.0, 1.0, 0.0, 0.0, None, 0.0, "infeasible")
+    for cls in (SolverError, InfeasibleError):
+        err = MODES[mode](cls("osqp: the constraints admit no solution", record))
+        assert type(err) is cls and str(err) == "osqp: the constraints admit no solution"
+        assert err.record == record and err.status == "primal infeasible"
