@@ -330,3 +330,15 @@ def test_a_solver_error_arrives_with_its_record(mode):
         err = MODES[mode](cls("osqp: the constraints admit no solution", record))
         assert type(err) is cls and str(err) == "osqp: the constraints admit no solution"
         assert err.record == record and err.status == "primal infeasible"
+
+
+@pytest.mark.parametrize("mode", list(MODES))
+def test_arrays_stay_read_only_in_a_copy(mode):
+    """A copied plant or law whose matrices could be changed in place would disagree with its cached products."""
+    plant, _ = paper_example("C")
+    assert plant.CB.shape == (3, 4)  # computed (and cached) before copying: the copy carries it
+    law = MODES[mode](PerfectControl(plant))
+    for arr in (law.plant.A, law.plant.B, law.plant.C, law.plant.CB, law.inverse, law.gain):
+        assert not arr.flags.writeable
+        with pytest.raises(ValueError):
+            arr[0, 0] = 1.0

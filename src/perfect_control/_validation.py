@@ -46,6 +46,7 @@ __all__ = [
     "as_preview",
     "as_solver_options",
     "read_only",
+    "restore_read_only",
 ]
 
 
@@ -372,3 +373,19 @@ def read_only(value: Any) -> np.ndarray:
     out = np.array(value, dtype=np.float64, order="C")
     out.setflags(write=False)
     return out
+
+
+def restore_read_only(obj: Any, state: dict) -> None:
+    """``__setstate__`` of an object whose arrays are read-only: set ``state`` and lock its arrays again.
+
+    A pickled or deep-copied array comes back writeable; a plant whose ``A`` could then be changed in
+    place would no longer match the products cached from it (``CB``, the gains).
+    """
+    for value in state.values():
+        if isinstance(value, np.ndarray):
+            value.setflags(write=False)
+        elif isinstance(value, tuple):
+            for item in value:
+                if isinstance(item, np.ndarray):
+                    item.setflags(write=False)
+    obj.__dict__.update(state)

@@ -20,7 +20,7 @@ import copy
 
 import numpy as np
 
-from .._validation import as_matrix
+from .._validation import as_matrix, restore_read_only
 from ..errors import InvalidParameterError, RankConditionError
 from ._step_inputs import StepInputBuffer
 from .inverses import numerical_rank, pinv
@@ -174,6 +174,9 @@ class PerfectControl:
             if np.linalg.norm(P, 2) <= rtol * scale**m:
                 return m
         return None
+
+    def __setstate__(self, state: dict) -> None:
+        restore_read_only(self, state)  # the inverse and the gains stay read-only in a copy
 
     def __copy__(self) -> PerfectControl:
         """An independent controller: ``copy.copy`` is ``copy.deepcopy``

@@ -16,7 +16,7 @@ from functools import cached_property
 
 import numpy as np
 
-from .._validation import as_history, as_matrix, as_positive_int, as_vector, read_only
+from .._validation import as_history, as_matrix, as_positive_int, as_vector, read_only, restore_read_only
 from ..errors import DimensionError, InvalidParameterError, InvalidTypeError
 
 __all__ = ["Plant", "as_plant"]
@@ -65,6 +65,9 @@ class Plant:
         self.delay = as_positive_int(delay, "delay")
         self.name = str(name)
         self.description = str(description)
+
+    def __setstate__(self, state: dict) -> None:
+        restore_read_only(self, state)  # the matrices (and the products cached from them) stay read-only
 
     @classmethod
     def from_statespace(cls, sys, delay: int = 1, *, name: str | None = None, description: str = "") -> Plant:
