@@ -296,8 +296,8 @@ def _run(ctrl, plant, x0, steps):
     return simulate(plant, ctrl, x0, steps)
 
 
-def test_joblib_loky_over_prebuilt_controllers_matches_the_serial_run():
-    joblib = pytest.importorskip("joblib")
+def _shipped_controllers():
+    """Pre-built controllers to ship to workers, whether each copies exactly, and the serial runs."""
     plant, x0 = paper_example("C")
     stepped = OneStepQP(plant)
     stepped.control(x0)  # shipped with a warm start: the worker's OSQP restarts from it
@@ -309,10 +309,15 @@ def test_joblib_loky_over_prebuilt_controllers_matches_the_serial_run():
         MPC(plant, 3, R=1e-3, u_min=-1, u_max=1),
     ]
     exact = [True, True, False, True, True]  # fresh controllers and stateless solvers copy exactly
-    steps = 15
     shipped = [copy.deepcopy(c) for c in controllers]  # the serial run must not move the shipped ones
-    serial = [_run(c, plant, x0, steps) for c in controllers]
-    parallel = joblib.Parallel(n_jobs=2, backend="loky")(joblib.delayed(_run)(c, plant, x0, steps) for c in shipped)
+    serial = [_run(c, plant, x0, PARALLEL_STEPS) for c in controllers]
+    return plant, x0, controllers, exact, shipped, serial
+
+
+PARALLEL_STEPS = 15
+
+
+def _same_closed_loops(controllers, exact, serial, parallel) -> None:
     for ctrl, same, a, b in zip(controllers, exact, serial, parallel):
         if same:
             np.testing.assert_array_equal(b.u, a.u)
@@ -320,6 +325,25 @@ def test_joblib_loky_over_prebuilt_controllers_matches_the_serial_run():
         else:
             tol = expected_accuracy(ctrl.solver_name).value
             assert np.abs(b.u - a.u).max() <= tol * max(1.0, float(np.abs(a.u).max()))
+
+
+def test_joblib_loky_over_prebuilt_controllers_matches_the_serial_run():
+    joblib = pytest.importorskip("joblib")
+    plant, x0, controllers, exact, shipped, serial = _shipped_controllers()
+    parallel = joblib.Parallel(n_jobs=2, backend="loky")(
+        joblib.delayed(_run)(c, plant, x0, PARALLEL_STEPS) for c in shipped
+    )
+    _same_closed_loops(controllers, exact, serial, parallel)
+
+
+def test_dask_local_cluster_over_prebuilt_controllers_matches_the_serial_run():
+    distributed = pytest.importorskip("distributed")
+    plant, x0, controllers, exact, shipped, serial = _shipped_controllers()
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        with distributed.Client(cluster) as client:
+            futures = [client.submit(_run, c, plant, x0, PARALLEL_STEPS, pure=False) for c in shipped]
+            parallel = client.gather(futures)
+    _same_closed_loops(controllers, exact, serial, parallel)
 
 
 @pytest.mark.parametrize("mode", ["pickle", "cloudpickle", "deepcopy"])
