@@ -41,6 +41,7 @@ __all__ = [
     "as_history",
     "as_positive_int",
     "as_nonnegative_float",
+    "as_dead_times",
     "as_bounds",
     "as_weight",
     "as_preview",
@@ -163,6 +164,35 @@ def as_nonnegative_float(value: Any, name: str, *, positive: bool = False) -> fl
         error = InvalidParameterError if np.isfinite(v) else NonFiniteSettingError
         raise error(f"{name} must be a finite number {'>' if positive else '>='} 0, got {value!r}.")
     return v
+
+
+def as_dead_times(value: Any, name: str, size: int, *, integer: bool, minimum: float = 0.0) -> np.ndarray:
+    """Dead times: one number for all ``size`` channels or one per channel, each finite and >= ``minimum``.
+
+    ``integer=True`` (samples of a discrete-time model) refuses fractions such
+    as 1.5 but accepts 2.0; the result is a float array of length ``size``.
+    """
+    if _is_bool(value) or isinstance(value, (str, bytes)):
+        raise InvalidTypeError(f"{name} must be a number or a list of {size} numbers, got {value!r}.")
+    arr = as_real_array(value, name)
+    if arr.ndim == 0:
+        arr = np.full(size, float(arr))
+    elif arr.ndim != 1 or arr.shape[0] != size:
+        raise DimensionError(
+            f"{name} must be one number or one per channel ({size}), got shape {arr.shape}."
+        )
+    if not np.isfinite(arr).all():
+        i = _first(~np.isfinite(arr))
+        raise NonFiniteError(f"{name} must be finite; entry {i} is {arr[i]}.")
+    if np.any(arr < minimum):
+        i = _first(arr < minimum)
+        raise InvalidParameterError(f"{name}[{i}] must be >= {minimum:g}, got {arr[i]:g}.")
+    if integer and np.any(arr != np.round(arr)):
+        i = _first(arr != np.round(arr))
+        raise InvalidParameterError(
+            f"{name}[{i}] must be a whole number of samples for a discrete-time model, got {arr[i]:g}."
+        )
+    return arr.astype(float)
 
 
 def _first(mask: np.ndarray) -> int:

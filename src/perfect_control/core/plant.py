@@ -16,8 +16,9 @@ from functools import cached_property
 
 import numpy as np
 
-from .._validation import as_history, as_matrix, as_positive_int, as_vector, read_only
+from .._validation import as_history, as_matrix, as_nonnegative_float, as_positive_int, as_vector, read_only
 from ..errors import DimensionError, InvalidParameterError, InvalidTypeError
+from .delays import DelayStructure, lift_state, resolve_discrete_delays
 
 __all__ = ["Plant", "as_plant"]
 
@@ -30,9 +31,23 @@ class Plant:
     A, B, C:
         Real finite matrices of shapes (n, n), (n, nu) and (ny, n).
     delay:
-        The input delay ``d >= 1``; ``d = 1`` is the ordinary one-step plant.
+        The input delay ``d >= 1``; ``d = 1`` is the ordinary one-step plant
+        (default). One per input gives per-channel delays (see below).
+    input_delay:
+        MATLAB's convention instead of ``delay``: the dead time ``m >= 0`` in
+        samples, ``d = m + 1`` (``InputDelay = 0`` is ``delay = 1``). Giving
+        both is an error unless they agree.
+    dt:
+        The sample time (any time unit), or ``None``: time is counted in steps.
+        Trajectories, tables and figures then carry ``t = k dt``.
     name, description:
         Free text used in tables and figures.
+
+    Per-channel delays (``delay = [d_1, ..., d_nu]`` or ``input_delay = [m_1, ...]``)
+    are realised exactly: the smallest is the plant's ``delay``, the rest delay-line
+    states after the model's states, so ``A``, ``B``, ``C`` and ``n`` are those of the
+    realised plant (:attr:`structure` says how; :meth:`lift_state` turns a model
+    state into a realised one). The law and MPC act on that realised state.
 
     Raises
     ------
@@ -41,7 +56,9 @@ class Plant:
         that is not an integer >= 1.
     """
 
-    def __init__(self, A, B, C, delay: int = 1, *, name: str = "", description: str = "") -> None:
+    def __init__(
+        self, A, B, C, delay: int | None = None, *, input_delay=None, dt=None, name: str = "", description: str = ""
+    ) -> None:
         A = as_matrix(A, "A")
         if A.shape[0] != A.shape[1] or A.shape[0] == 0:
             raise DimensionError(
@@ -61,14 +78,18 @@ class Plant:
                 f"C must have shape (ny, n) = (ny >= 1, {n}) to match A, got {C.shape}. "
                 "C has one row per output and one column per state; transpose it if you wrote it the other way."
             )
+        self.dt = None if dt is None else as_nonnegative_float(dt, "dt", positive=True)
+        A, B, C, delay, self._structure = resolve_discrete_delays(A, B, C, delay, input_delay, self.dt)
         self.A, self.B, self.C = A, B, C
         self.delay = as_positive_int(delay, "delay")
         self.name = str(name)
         self.description = str(description)
 
     @classmethod
-    def from_statespace(cls, sys, delay: int = 1, *, name: str | None = None, description: str = "") -> Plant:
-        """A plant from a discrete-time python-control or scipy.signal system.
+    def from_statespace(
+        cls, sys, delay: int | None = None, *, input_delay=None, dt=None, name: str | None = None, description: str = ""
+    ) -> Plant:
+        """A plant from a python-control or scipy.signal system, discrete time or (with ``dt``) continuous.
 
         The system ``x(k+1) = A x(k) + B u(k)``, ``y = C x + D u`` becomes the
         paper's ``x(k+1) = A x(k) + B u(k-d+1)``, ``y = C x``: ``delay = 1``
@@ -84,7 +105,19 @@ class Plant:
             discrete time and have ``D = 0``. python-control is not needed
             for scipy systems.
         delay:
-            The input delay ``d >= 1``.
+            The input delay ``d >= 1`` of a discrete-time system (one per input
+            for per-channel delays).
+        input_delay:
+            MATLAB's ``InputDelay`` instead of ``delay``: for a discrete-time
+            system the dead time ``m`` in samples, ``d = m + 1``; for a
+            continuous-time system the dead time in the time unit of ``dt``.
+            One number or one per input.
+        dt:
+            For a continuous-time system (scipy ``lti``, python-control
+            ``dt = 0``): the sample time of the zero-order-hold discretisation,
+            see :meth:`from_continuous`. For a discrete-time system it is taken
+            from the system (python-control's ``dt = True`` means "steps"); a
+            different value is an error.
         name, description:
             Free text; by default python-control's system name is kept.
 
@@ -107,7 +140,6 @@ class Plant:
             raise InvalidTypeError(
                 f"from_statespace needs a python-control or scipy.signal system with A, B, C, D and dt, got {kind}."
             )
-        _require_discrete_time(sys, kind)
         A, B, C = (as_matrix(getattr(sys, key), key) for key in ("A", "B", "C"))
         D = as_matrix(np.atleast_2d(sys.D), "D")
         if np.any(D != 0):
@@ -118,7 +150,128 @@ class Plant:
             )
         if name is None:
             name = getattr(sys, "name", "") or ""
-        return cls(A, B, C, delay, name=name, description=description)
+        if _is_continuous(sys) and dt is not None:
+            if delay is not None:
+                raise InvalidParameterError(
+                    f"the {kind} is continuous time: give its dead time as input_delay, in the time unit of dt, "
+                    "not as delay (samples)."
+                )
+            return cls.from_continuous(A, B, C, dt, input_delay, name=name, description=description)
+        _require_discrete_time(sys, kind)
+        dt = _system_sample_time(sys, dt, kind)
+        return cls(A, B, C, delay, input_delay=input_delay, dt=dt, name=name, description=description)
+
+    @classmethod
+    def from_continuous(
+        cls, A, B, C, dt, input_delay=None, *, name: str = "", description: str = ""
+    ) -> Plant:
+        """A plant from a continuous-time model ``x' = A x + B u(t - tau)``, ``y = C x``, sampled at ``dt``.
+
+        The inputs are held constant over each sample (zero-order hold,
+        scipy's ``cont2discrete``). A dead time that is a multiple of ``dt``
+        becomes that many samples; one that is not, ``tau = (m + f) dt`` with
+        ``0 < f < 1``, is realised exactly by the modified z-transform (the
+        held input splits into two parts acting on ``u(k-m)`` and
+        ``u(k-m-1)``; one extra delay-line state for that input), see
+        :mod:`perfect_control.core.continuous`. The state keeps the model's
+        coordinates, ``x(k) = x(k dt)``, followed by the delay-line states.
+
+        Parameters
+        ----------
+        A, B, C:
+            The continuous-time matrices, shapes (n, n), (n, nu), (ny, n).
+        dt:
+            The sample time, > 0; the plant keeps it.
+        input_delay:
+            Dead time in the time unit of ``dt`` (MATLAB's ``InputDelay`` of a
+            continuous-time model): ``None`` (none), one number, or one per input.
+        """
+        from .continuous import continuous_realisation
+
+        model = cls(A, B, C)  # the shape and value checks, with the plant's own messages
+        Az, Bz, Cz, d, structure = continuous_realisation(model.A, model.B, model.C, dt, input_delay)
+        return cls._realised(Az, Bz, Cz, d, structure, name=name, description=description)
+
+    @classmethod
+    def from_transfer_function(
+        cls,
+        num,
+        den,
+        dt=None,
+        continuous: bool = True,
+        input_delay=None,
+        io_delay=None,
+        *,
+        name: str = "",
+        description: str = "",
+    ) -> Plant:
+        """A plant from a MIMO transfer-function matrix with dead times; slycot is not needed.
+
+        Parameters
+        ----------
+        num, den:
+            ``num[i][j]``, ``den[i][j]``: coefficient lists (highest power first,
+            as python-control and scipy) of output ``i`` / input ``j``; a zero
+            numerator is an absent element. Every element must be strictly
+            proper (``D = 0``).
+        dt:
+            The sample time: the zero-order-hold discretisation step when
+            ``continuous`` (required), else the sample time of the ``z``-domain
+            matrix (optional, ``None`` = steps).
+        continuous:
+            ``True`` for ``G(s)``, ``False`` for ``G(z)``.
+        input_delay, io_delay:
+            Dead times per input (one number or ``nu``) and per element
+            (``io_delay[i][j]``, ny x nu); they add up. In the time unit of
+            ``dt`` when continuous, in samples when discrete (MATLAB's
+            ``InputDelay`` / ``IODelay``). Dead times that are not multiples of
+            ``dt`` are realised exactly (:meth:`from_continuous`).
+
+        The realisation (per-element canonical forms, reduced to a minimal
+        one, dead times as the common delay and delay lines) is described in
+        :mod:`perfect_control.core.transfer`.
+        """
+        from .transfer import transfer_realisation
+
+        Az, Bz, Cz, d, structure = transfer_realisation(num, den, dt, continuous, input_delay, io_delay)
+        return cls._realised(Az, Bz, Cz, d, structure, name=name, description=description)
+
+    @classmethod
+    def _realised(cls, A, B, C, delay, structure, *, name: str, description: str) -> Plant:
+        plant = cls(A, B, C, delay, dt=structure.dt, name=name, description=description)
+        plant._structure = structure
+        return plant
+
+    # ------------------------------------------------------ delay structure
+    @property
+    def structure(self) -> DelayStructure:
+        """How the state was built: model states, delay-line states, per-channel dead times (in samples)."""
+        if self._structure is not None:
+            return self._structure
+        return DelayStructure(
+            n_model=self.n,
+            delay_states=0,
+            delay=self.delay,
+            input_delays=(float(self.delay - 1),) * self.nu,
+            io_delays=None,
+            line_lengths=(0,) * self.nu,
+            dt=self.dt,
+            source="discrete-time state space",
+        )
+
+    @property
+    def input_delay(self):
+        """MATLAB's ``InputDelay`` in samples, per input: ``delay - 1`` plus each input's delay line."""
+        return self.structure.input_delays
+
+    def lift_state(self, x0, u_past=None) -> np.ndarray:
+        """The realised state (length ``n``) of a model state (length ``structure.n_model``), delay lines at rest.
+
+        ``u_past`` (optional) fills the delay lines: shape (longest line, nu),
+        newest first, ``u(-d)`` first. A state already of length ``n`` is
+        returned as it is.
+        """
+        return lift_state(self._structure, self.n, x0, u_past)
 
     # ------------------------------------------------------------------ sizes
     @property
@@ -225,7 +378,7 @@ class Plant:
         """
         n, nu, d = self.n, self.nu, self.delay
         if d == 1:
-            return Plant(self.A, self.B, self.C, 1, name=self.name, description=self.description)
+            return Plant(self.A, self.B, self.C, 1, dt=self.dt, name=self.name, description=self.description)
         nz = n + (d - 1) * nu
         Az = np.zeros((nz, nz))
         Az[:n, :n] = self.A
@@ -234,7 +387,8 @@ class Plant:
         Bz = np.zeros((nz, nu))
         Bz[n : n + nu] = np.eye(nu)
         Cz = np.hstack([self.C, np.zeros((self.ny, (d - 1) * nu))])
-        return Plant(Az, Bz, Cz, 1, name=f"{self.name} (augmented)" if self.name else "", description=self.description)
+        label = f"{self.name} (augmented)" if self.name else ""
+        return Plant(Az, Bz, Cz, 1, dt=self.dt, name=label, description=self.description)
 
     def augmented_state(self, x, u_past=None) -> np.ndarray:
         """Stack ``z = [x; u(k-1); ...; u(k-d+1)]`` from a state and a history."""
@@ -269,7 +423,7 @@ def as_plant(value, name: str = "plant") -> Plant:
 def _require_discrete_time(sys, kind: str) -> None:
     """Refuse continuous-time systems (scipy ``lti``, python-control ``dt = 0``) and unknown time bases."""
     dt = sys.dt
-    hint = "Discretise it first (control.c2d / scipy.signal.cont2discrete) and pass the discrete-time system."
+    hint = "Pass dt= (the sample time) to discretise it by zero-order hold, or discretise it first."
     module = type(sys).__module__.split(".")[0]
     if module == "scipy":
         from scipy import signal
@@ -290,3 +444,27 @@ def _require_discrete_time(sys, kind: str) -> None:
         raise InvalidParameterError(f"the {kind} is continuous time (dt = 0); the plant is discrete. {hint}")
 
 
+
+
+def _is_continuous(sys) -> bool:
+    """A scipy ``lti`` that is not a ``dlti``, or a python-control system with ``dt = 0``."""
+    if type(sys).__module__.split(".")[0] == "scipy":
+        from scipy import signal
+
+        return not isinstance(sys, signal.dlti)
+    dt = sys.dt
+    return dt is not None and not isinstance(dt, bool) and dt == 0
+
+
+def _system_sample_time(sys, dt, kind: str):
+    """A discrete-time system's sample time (``None`` for python-control's ``dt = True``), checked against ``dt``."""
+    own = sys.dt
+    own = None if own is None or isinstance(own, bool) else float(own)
+    if dt is None:
+        return own
+    dt = as_nonnegative_float(dt, "dt", positive=True)
+    if own is not None and not np.isclose(own, dt, rtol=1e-12, atol=0.0):
+        raise InvalidParameterError(
+            f"dt = {dt:g} disagrees with the {kind}'s own sample time {own:g}; leave dt out for a discrete-time system."
+        )
+    return dt
