@@ -88,6 +88,12 @@ def _finish(ax, ylabel: str, legend: bool = True) -> None:
         ax.legend(loc="best", fontsize="small", ncol=2, framealpha=0.8)
 
 
+def _time_scale(traj: Trajectory) -> tuple[float, str]:
+    """``(scale, axis name)``: times are ``k * scale``, in seconds when the plant has a sample time."""
+    dt = getattr(traj, "dt", None)
+    return (1.0, "k") if dt is None else (float(dt), f"t (s), dt = {dt:g} s")
+
+
 def _steps_of(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(k, u)`` for a zero-order-hold step plot: ``u(k)`` held over ``[k, k+1)``."""
     k = np.arange(u.shape[0] + 1)
@@ -125,10 +131,12 @@ def plot_trajectory(
     matplotlib.figure.Figure with three axes: x(k), u(k), y(k).
     """
     fig, (ax_x, ax_u, ax_y) = _figure_and_axes(fig, axes, 3, (7.0, 7.5))
-    k = traj.time
+    scale, axis_name = _time_scale(traj)
+    k = traj.time * scale
     for i in range(traj.x.shape[1]):
         ax_x.plot(k, traj.x[:, i], marker="o", ms=3, label=f"$x_{{{i + 1}}}$")
     ku, us = _steps_of(traj.u)
+    ku = ku * scale
     for i in range(traj.u.shape[1]):
         ax_u.step(ku, us[:, i], where="post", label=f"$u_{{{i + 1}}}$")
     for i in range(traj.y.shape[1]):
@@ -139,8 +147,9 @@ def plot_trajectory(
         ax_y.plot([], [], ls="--", color="0.35", lw=1.2, label="$y_{ref}$ (dashed, same colour)")
     for ax, label in ((ax_x, "x(k)"), (ax_u, "u(k)"), (ax_y, "y(k)")):
         _finish(ax, label)
-        _mark_delay(ax, traj.delay)
-    ax_y.set_xlabel(f"k   (dotted line: k = d = {traj.delay})")
+        _mark_delay(ax, traj.delay * scale)
+    where = f"k = d = {traj.delay}" if traj.dt is None else f"t = d dt, d = {traj.delay}"
+    ax_y.set_xlabel(f"{axis_name}   (dotted line: {where})")
     if title:
         fig.suptitle(title, fontsize="medium")
     if axes is None:
@@ -201,6 +210,7 @@ def plot_comparison(
     baseline = _check_runs(runs, baseline)
     fig, (ax_x, ax_u, ax_y, ax_d) = _figure_and_axes(fig, axes, 4, (7.5, 9.0))
     base = runs[baseline]
+    scale, axis_name = _time_scale(base)
     colours = [f"C{i % 10}" for i in range(len(runs))]
     for (name, traj), colour in zip(runs.items(), colours):
         is_base = name == baseline
@@ -208,8 +218,9 @@ def plot_comparison(
         label = f"{name} (baseline)" if is_base else name
         for ax, signal in ((ax_x, traj.x), (ax_y, traj.y)):
             for i in range(signal.shape[1]):
-                ax.plot(traj.time, signal[:, i], label=label if i == 0 else None, **style)
+                ax.plot(traj.time * scale, signal[:, i], label=label if i == 0 else None, **style)
         ku, us = _steps_of(traj.u)
+        ku = ku * scale
         for i in range(us.shape[1]):
             ax_u.step(ku, us[:, i], where="post", label=label if i == 0 else None, **style)
         if is_base:
@@ -217,16 +228,20 @@ def plot_comparison(
         du = np.abs(traj.u - base.u).max(axis=1)
         dy = np.abs(traj.y - base.y).max(axis=1)
         ax_d.semilogy(
-            np.arange(traj.steps), np.maximum(du, DIFFERENCE_FLOOR), color=colour, marker=".", label=f"{name}: u"
+            np.arange(traj.steps) * scale,
+            np.maximum(du, DIFFERENCE_FLOOR),
+            color=colour,
+            marker=".",
+            label=f"{name}: u",
         )
-        ax_d.semilogy(traj.time, np.maximum(dy, DIFFERENCE_FLOOR), color=colour, ls="--", label=f"{name}: y")
+        ax_d.semilogy(traj.time * scale, np.maximum(dy, DIFFERENCE_FLOOR), color=colour, ls="--", label=f"{name}: y")
     for ax, label in ((ax_x, "x(k)"), (ax_u, "u(k)"), (ax_y, "y(k)")):
         _finish(ax, label)
-        _mark_delay(ax, base.delay)
+        _mark_delay(ax, base.delay * scale)
     if len(runs) == 1:
         ax_d.text(0.5, 0.5, "only one run: nothing to compare", transform=ax_d.transAxes, ha="center", va="center")
     _finish(ax_d, f"max |· − {baseline}|")
-    ax_d.set_xlabel("k")
+    ax_d.set_xlabel(axis_name)
     if title:
         fig.suptitle(title, fontsize="medium")
     if axes is None:

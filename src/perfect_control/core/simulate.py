@@ -68,6 +68,8 @@ class Trajectory:
         Inputs before the start, newest first (``u(-1)`` first).
     delay:
         The plant's delay d.
+    dt:
+        The plant's sample time, or ``None`` (time in steps).
     """
 
     x: np.ndarray
@@ -76,6 +78,13 @@ class Trajectory:
     y_ref: np.ndarray
     u_history: np.ndarray
     delay: int
+    dt: float | None = None
+
+    @property
+    def t(self) -> np.ndarray:
+        """The times of ``x`` and ``y``: ``k * dt``, or ``k`` when ``dt`` is ``None``."""
+        k = np.arange(self.steps + 1)
+        return k * self.dt if self.dt is not None else k
 
     @property
     def steps(self) -> int:
@@ -110,10 +119,11 @@ class Trajectory:
         return frame
 
 
-def trajectory_columns(n: int, nu: int, ny: int) -> list[str]:
-    """The column names ``k, x1.., u1.., y1.., y_ref1..`` for the given sizes."""
+def trajectory_columns(n: int, nu: int, ny: int, *, time: bool = False) -> list[str]:
+    """The column names ``k, x1.., u1.., y1.., y_ref1..`` for the given sizes (``k, t, x1..`` with ``time``)."""
     return (
         ["k"]
+        + (["t"] if time else [])
         + [f"x{i + 1}" for i in range(n)]
         + [f"u{i + 1}" for i in range(nu)]
         + [f"y{i + 1}" for i in range(ny)]
@@ -124,12 +134,15 @@ def trajectory_columns(n: int, nu: int, ny: int) -> list[str]:
 def trajectory_table(traj: Trajectory) -> tuple[list[str], np.ndarray]:
     """``(columns, table)``: the trajectory as one float table of shape (steps+1, columns).
 
-    One row per time ``k = 0 ... steps``, columns :func:`trajectory_columns`.
+    One row per time ``k = 0 ... steps``, columns :func:`trajectory_columns`,
+    with a ``t = k dt`` column after ``k`` when the trajectory has a sample time.
     The ``u`` cells of the last row (``u(steps)`` is never computed) are NaN.
     """
     u = np.vstack([traj.u, np.full((1, traj.u.shape[1]), np.nan)])
-    table = np.hstack([traj.time[:, None].astype(float), traj.x, u, traj.y, traj.y_ref])
-    return trajectory_columns(traj.x.shape[1], traj.u.shape[1], traj.y.shape[1]), table
+    timed = getattr(traj, "dt", None) is not None
+    times = [traj.time[:, None].astype(float)] + ([traj.t[:, None]] if timed else [])
+    table = np.hstack([*times, traj.x, u, traj.y, traj.y_ref])
+    return trajectory_columns(traj.x.shape[1], traj.u.shape[1], traj.y.shape[1], time=timed), table
 
 
 def _reference_function(y_ref, plant: Plant, steps: int) -> Callable[[int], np.ndarray]:
@@ -259,7 +272,7 @@ def _closed_loop(
     ys = xs @ plant.C.T
     for a in (xs, us, ys, refs, history):
         a.setflags(write=False)
-    return Trajectory(x=xs, u=us, y=ys, y_ref=refs, u_history=history, delay=d)
+    return Trajectory(x=xs, u=us, y=ys, y_ref=refs, u_history=history, delay=d, dt=plant.dt)
 
 
 def _checked_input(u, k: int, controller: Any, nu: int) -> np.ndarray:
@@ -285,6 +298,7 @@ class BatchTrajectory:
     y_ref: np.ndarray
     u_history: np.ndarray
     delay: int
+    dt: float | None = None
 
     @property
     def batch_size(self) -> int:
@@ -292,7 +306,7 @@ class BatchTrajectory:
 
     def run(self, i: int) -> Trajectory:
         """Run ``i`` of the batch as an ordinary :class:`Trajectory`."""
-        return Trajectory(self.x[i], self.u[i], self.y[i], self.y_ref, self.u_history[i], self.delay)
+        return Trajectory(self.x[i], self.u[i], self.y[i], self.y_ref, self.u_history[i], self.delay, self.dt)
 
 
 def simulate_batch(plant: Plant, law: Any, x0s, steps: int, y_ref=None, u_history=None) -> BatchTrajectory:
@@ -354,4 +368,4 @@ def simulate_batch(plant: Plant, law: Any, x0s, steps: int, y_ref=None, u_histor
         inputs[:, k + d - 1] = u
         xs[:, k + 1] = xs[:, k] @ plant.A.T + inputs[:, k] @ plant.B.T
     ys = xs @ plant.C.T
-    return BatchTrajectory(x=xs, u=us, y=ys, y_ref=refs, u_history=hist, delay=d)
+    return BatchTrajectory(x=xs, u=us, y=ys, y_ref=refs, u_history=hist, delay=d, dt=plant.dt)

@@ -71,6 +71,7 @@ def write_trajectory(traj: Trajectory, path: str | Path, metadata: Mapping[str, 
         "format": _JSON_FORMAT,
         "metadata": dict(metadata or {}),
         "delay": traj.delay,
+        "dt": traj.dt,
         "u_history": traj.u_history.tolist(),
         "columns": columns,
         "rows": [[int(row[0])] + [None if math.isnan(v) else float(v) for v in row[1:]] for row in table],
@@ -79,7 +80,9 @@ def write_trajectory(traj: Trajectory, path: str | Path, metadata: Mapping[str, 
     return path
 
 
-def _from_table(columns: list[str], table: np.ndarray, delay: int, u_history: np.ndarray | None) -> Trajectory:
+def _from_table(
+    columns: list[str], table: np.ndarray, delay: int, u_history: np.ndarray | None, dt: float | None = None
+) -> Trajectory:
     def block(prefix: str) -> np.ndarray:
         idx = [i for i, c in enumerate(columns) if c.startswith(prefix) and c[len(prefix) :].isdigit()]
         return table[:, idx]
@@ -92,7 +95,9 @@ def _from_table(columns: list[str], table: np.ndarray, delay: int, u_history: np
     ]
     for a in arrays:
         a.setflags(write=False)
-    return Trajectory(*arrays, delay=delay)
+    if dt is None and "t" in columns and table.shape[0] > 1:
+        dt = float(table[1, columns.index("t")])  # t = k dt, so the row k = 1 holds dt itself
+    return Trajectory(*arrays, delay=delay, dt=dt)
 
 
 def read_trajectory(path: str | Path, delay: int | None = None) -> tuple[Trajectory, dict[str, Any]]:
@@ -109,7 +114,9 @@ def read_trajectory(path: str | Path, delay: int | None = None) -> tuple[Traject
                 f"{path}: not a perfect-control trajectory file (no 'format': {_JSON_FORMAT!r})."
             )
         table = np.array([[np.nan if v is None else v for v in row] for row in doc["rows"]], dtype=float)
-        traj = _from_table(doc["columns"], table, int(doc["delay"]), np.array(doc["u_history"], dtype=float))
+        traj = _from_table(
+            doc["columns"], table, int(doc["delay"]), np.array(doc["u_history"], dtype=float), doc.get("dt")
+        )
         return traj, doc["metadata"]
     if delay is None:
         raise InvalidParameterError(f"{path}: a CSV trajectory does not record the delay; pass delay=d.")
