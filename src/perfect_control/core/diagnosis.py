@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .delays import DelayStructure
 from .inverses import default_tolerance, numerical_rank, pinv, singular_values
 from .plant import Plant
 
@@ -59,6 +60,10 @@ class Diagnosis:
         reach, ``range(C B)``. Under the theorem conditions this equals the
         projector onto ``range(C)`` and a constant reference settles at
         ``output_projector @ y_ref``.
+    structure:
+        How the state was built (:class:`~perfect_control.core.delays.DelayStructure`):
+        the model's states, the delay-line states, the per-channel dead times.
+        The ranks above are those of the realised plant the law acts on.
     """
 
     n: int
@@ -76,6 +81,7 @@ class Diagnosis:
     deadbeat_guaranteed: bool
     controllable: bool
     output_projector: np.ndarray
+    structure: DelayStructure | None = None
 
     @property
     def rank_decision_margin(self) -> float:
@@ -115,6 +121,8 @@ class Diagnosis:
             ("deadbeat guaranteed (y_ref = 0)", yes[self.deadbeat_guaranteed]),
             ("controllable (Remark 1)", yes[self.controllable]),
         ]
+        if self.structure is not None and (self.structure.delay_states or self.structure.dt is not None):
+            rows.append(("state (realised)", str(self.structure)))
         width = max(len(k) for k, _ in rows)
         return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
 
@@ -153,4 +161,5 @@ def diagnose(plant: Plant, tol: float | None = None) -> Diagnosis:
         deadbeat_guaranteed=theorem,
         controllable=numerical_rank(_controllability_matrix(plant.A, plant.B), tol) == n,
         output_projector=projector,
+        structure=plant.structure,
     )
