@@ -35,6 +35,7 @@ from .._validation import as_real_array, as_vector
 from ..core.examples import PAPER_EXAMPLES, paper_example
 from ..core.plant import Plant
 from ..errors import PerfectControlError
+from .model_files import ARRAY_SUFFIXES, MODEL_KEYS, FieldProblem, is_model_data, plant_from_fields, read_array_file
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -144,9 +145,21 @@ def load_plant(name_or_path: str | Path) -> PlantSpec:
 
 
 def read_plant_file(path: str | Path) -> PlantSpec:
-    """Read and validate a ``.toml`` or ``.json`` plant file (see the module docstring)."""
+    """Read and validate a ``.toml``, ``.json``, ``.mat`` or ``.npz`` plant file (see the module docstring).
+
+    The keys ``dt``, ``input_delay``, ``continuous``, ``num``, ``den``,
+    ``io_delay`` and the binary files are described in
+    :mod:`perfect_control.io.model_files`.
+    """
     path = Path(path)
+    if path.suffix.lower() in ARRAY_SUFFIXES:
+        try:
+            return _model_spec(path, read_array_file(path))
+        except FieldProblem as exc:
+            raise PlantFileError(path, exc.field, exc.problem) from None
     data = _parse(path)
+    if is_model_data(data):
+        return _model_spec(path, data)
     unknown = sorted(set(data) - set(_REQUIRED) - set(_OPTIONAL))
     if unknown:
         raise PlantFileError(
@@ -180,6 +193,45 @@ def read_plant_file(path: str | Path) -> PlantSpec:
         raise PlantFileError(path, field if field in _REQUIRED else None, str(exc)) from None
     sizes = {"n": plant.n, "nu": plant.nu, "ny": plant.ny}
     x0 = _vector(path, "x0", data["x0"], "n", plant.n) if "x0" in data else np.zeros(plant.n)
+    x0.setflags(write=False)
+    bounds = {
+        key: _vector(path, key, data[key], size, sizes[size], bound=True)
+        for key, size in _BOUND_KEYS.items()
+        if key in data
+    }
+    for low, high in (("u_min", "u_max"), ("du_min", "du_max"), ("y_min", "y_max")):
+        if low in bounds and high in bounds and np.any(bounds[low] > bounds[high]):
+            i = int(np.argmax(bounds[low] > bounds[high]))
+            raise PlantFileError(
+                path, low, f"entry {i} is {bounds[low][i]:g}, above {high}[{i}] = {bounds[high][i]:g}; swap them"
+            )
+    return PlantSpec(plant=plant, x0=x0, source=str(path), **bounds)
+
+
+def _model_spec(path: Path, data: dict[str, Any]) -> PlantSpec:
+    """A plant file with any of the keys of :mod:`perfect_control.io.model_files`."""
+    allowed = ("A", "B", "C", "delay", *MODEL_KEYS, *_OPTIONAL)
+    unknown = sorted(set(data) - set(allowed))
+    if unknown:
+        raise PlantFileError(path, unknown[0], f"unknown key; a plant file has the keys {', '.join(allowed)}")
+    fields = dict(data)
+    for key in ("A", "B", "C"):
+        if key in fields:
+            fields[key] = _numbers(path, key, fields[key], ndim=2)
+    for key in ("name", "description"):
+        if key in data and not isinstance(data[key], str):
+            raise PlantFileError(path, key, f"must be text, got {data[key]!r}")
+    try:
+        plant = plant_from_fields(fields, data.get("name", path.stem), data.get("description", ""))
+    except FieldProblem as exc:
+        raise PlantFileError(path, exc.field, exc.problem) from None
+    sizes = {"n": plant.n, "nu": plant.nu, "ny": plant.ny}
+    x0 = np.zeros(plant.n)
+    if "x0" in data:
+        given = data["x0"]
+        model = plant.structure.n_model
+        size = model if isinstance(given, list) and len(given) == model != plant.n else plant.n
+        x0 = plant.lift_state(_vector(path, "x0", given, "n" if size == plant.n else "the model's n", size))
     x0.setflags(write=False)
     bounds = {
         key: _vector(path, key, data[key], size, sizes[size], bound=True)
@@ -289,6 +341,8 @@ def _plant_dict(spec: PlantSpec) -> dict[str, Any]:
     if p.description:
         data["description"] = p.description
     data.update(delay=p.delay, A=p.A.tolist(), B=p.B.tolist(), C=p.C.tolist(), x0=np.asarray(spec.x0).tolist())
+    if p.dt is not None:
+        data["dt"] = p.dt
     data.update({key: value.tolist() for key, value in spec.bounds.items()})
     return data
 
@@ -297,7 +351,7 @@ def plant_to_toml(spec: PlantSpec) -> str:
     """The plant file of ``spec`` as TOML text; :func:`read_plant_file` reads it back exactly."""
     lines = ["# perfect-control plant file: x(k+1) = A x(k) + B u(k-d+1), y = C x, d = delay"]
     for key, value in _plant_dict(spec).items():
-        lines.append(f"{key} = {value}" if key == "delay" else f"{key} = {_toml_value(value)}")
+        lines.append(f"{key} = {value!r}" if key in ("delay", "dt") else f"{key} = {_toml_value(value)}")
     return "\n".join(lines) + "\n"
 
 
