@@ -139,17 +139,24 @@ def _krylov_basis(A: np.ndarray, B: np.ndarray, tol: float) -> np.ndarray:
 
 
 def minimal_realisation(A: np.ndarray, B: np.ndarray, C: np.ndarray, tol: float = MINREAL_TOL):
-    """``(A, B, C)`` reduced to its reachable and observable part, the same input-output map."""
+    """``(A, B, C)`` reduced to its reachable and observable part, the same input-output map.
+
+    A part that is already minimal keeps its coordinates (no rotation), so the
+    structural zeros of a block-diagonal realisation stay exact zeros.
+    """
     if A.shape[0] == 0:
         return A, B, C
     scale = max(np.linalg.norm(A, 2), np.linalg.norm(B, 2), np.finfo(float).tiny)
     V = _krylov_basis(A, B, tol * scale)
-    A1, B1, C1 = V.T @ A @ V, V.T @ B, C @ V
-    if A1.shape[0] == 0:
-        return A1, B1, C1
-    scale = max(np.linalg.norm(A1, 2), np.linalg.norm(C1, 2), np.finfo(float).tiny)
-    W = _krylov_basis(A1.T, C1.T, tol * scale)
-    return W.T @ A1 @ W, W.T @ B1, C1 @ W
+    if V.shape[1] < A.shape[0]:
+        A, B, C = V.T @ A @ V, V.T @ B, C @ V
+    if A.shape[0] == 0:
+        return A, B, C
+    scale = max(np.linalg.norm(A, 2), np.linalg.norm(C, 2), np.finfo(float).tiny)
+    W = _krylov_basis(A.T, C.T, tol * scale)
+    if W.shape[1] < A.shape[0]:
+        A, B, C = W.T @ A @ W, W.T @ B, C @ W
+    return A, B, C
 
 
 def _io_delays(value, ny: int, nu: int, integer: bool) -> np.ndarray:
