@@ -378,3 +378,9 @@ def test_cli_simulates_a_transfer_function_plant_file_end_to_end(tmp_path):
     plant = load_plant(plant_file).plant
     again = simulate(plant, PerfectControl(plant), np.zeros(plant.n), 20, y_ref=[1.0, 0.0])
     assert np.allclose(traj.y, again.y, rtol=1e-14, atol=1e-14)
+
+
+def test_cli_help_states_the_delay_conventions(capsys):
+    assert main(["simulate", "--help"]) == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert "d = m + 1" in text and ".mat" in text and "io_delay" in text

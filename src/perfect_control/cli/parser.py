@@ -28,7 +28,13 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(f"{self.prog}: {message} (see {self.prog} --help)")
 
 
-_PLANT_HELP = "a built-in plant (paper-a, paper-b, paper-c) or a .toml / .json plant file"
+_PLANT_HELP = (
+    "a built-in plant (paper-a, paper-b, paper-c) or a plant file: .toml / .json with A, B, C and the paper's "
+    "delay = d or MATLAB's input_delay = m (samples; d = m + 1; one per input for per-channel dead times), "
+    "dt (the sample time: a t column, seconds in figures), continuous = true (A, B, C continuous time, "
+    "sampled by zero-order hold at dt, input_delay then in the unit of dt), or num, den, io_delay (a "
+    "transfer-function matrix); or .mat / .npz (MATLAB's A, B, C, D, Ts, InputDelay)"
+)
 
 
 def _add_run_options(p: argparse.ArgumentParser) -> None:
