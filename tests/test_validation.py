@@ -278,3 +278,22 @@ def test_the_qp_builders_take_bounds_and_weights_through_the_same_helpers():
     assert np.isneginf(b.y_min).all() and not b.u_min.flags.writeable
     qp = condensed_qp(PredictionModel(PLANT, 2), mpc_weights(PLANT, R=1e-3), b)
     assert qp.problem.n_constraints > 0
+
+
+def test_as_dead_times_takes_one_number_or_one_per_channel():
+    import numpy as np
+
+    from perfect_control._validation import as_dead_times
+    from perfect_control.errors import DimensionError, InvalidParameterError, InvalidTypeError, NonFiniteError
+
+    assert as_dead_times(2, "input_delay", 3, integer=True).tolist() == [2.0, 2.0, 2.0]
+    assert as_dead_times([0.5, 1.25], "input_delay", 2, integer=False).tolist() == [0.5, 1.25]
+    for value, error, words in [
+        ([1, 2, 3], DimensionError, "one per channel"),
+        ([1.5, 2], InvalidParameterError, "input_delay\\[0\\].*whole number"),
+        ([-1, 2], InvalidParameterError, "input_delay\\[0\\] must be >= 0"),
+        ([np.inf, 2], NonFiniteError, "finite"),
+        (True, InvalidTypeError, "a number"),
+    ]:
+        with pytest.raises(error, match=words):
+            as_dead_times(value, "input_delay", 2, integer=True)
