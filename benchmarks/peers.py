@@ -30,6 +30,8 @@ import osqp
 import scipy.sparse as sp
 from harness import NotAvailable
 
+from perfect_control.solvers.silence import silenced
+
 __all__ = [
     "osqp_settings",
     "BareOSQP",
@@ -129,6 +131,9 @@ class BareOSQP:
         self.nz = nz
         self.solver = osqp.OSQP()
         self.solver.setup(sp.triu(P, format="csc"), self.q, sp.csc_matrix(A), self.l, self.u, **self.settings)
+        # OSQP's Python build prints "Polishing not needed" through sys.stdout whatever `verbose` says;
+        # the package's adapter silences it the same way (Python streams only: almost free per step).
+        self._quiet = silenced(fds=())
         self.iterations = 0
         self.solves = 0
 
@@ -155,7 +160,8 @@ class BareOSQP:
             # ulp; OSQP would then refuse the update (l > u) and silently solve the old problem.
             np.maximum(self.u, self.l, out=self.u)
         self.solver.update(**kw)
-        res = self.solver.solve(raise_error=False)
+        with self._quiet:
+            res = self.solver.solve(raise_error=False)
         if res.info.status_val != osqp.SolverStatus.OSQP_SOLVED:
             raise RuntimeError(f"bare OSQP: status {res.info.status}")
         self.iterations += res.info.iter

@@ -2,7 +2,8 @@
 
 Run from the repository root::
 
-    python benchmarks/run.py             # the full run, writes benchmarks/RESULTS.md
+    python benchmarks/run.py             # the full run, writes benchmarks/results-latest.md (not tracked)
+    python benchmarks/run.py --out benchmarks/RESULTS.md   # the same, updating the tracked report
     python benchmarks/run.py --quick     # smoke run: every row a few times, agreement checked
     python benchmarks/run.py --only mpc  # cases whose title contains "mpc"
 
@@ -777,7 +778,13 @@ def kept_section(path: Path) -> list[str]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="smoke run: short episodes, few repetitions")
-    parser.add_argument("--out", type=Path, default=HERE / "RESULTS.md", help="the Markdown report to write")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=HERE / "results-latest.md",
+        help="the Markdown report to write (default: benchmarks/results-latest.md, not tracked; "
+        "--out benchmarks/RESULTS.md updates the tracked report)",
+    )
     parser.add_argument("--only", action="append", default=[], help="run cases whose title contains this (repeatable)")
     parser.add_argument("--rounds", type=int, default=None, help="interleaved rounds per case (default 15, quick 2)")
     parser.add_argument("--no-profile", action="store_true", help="do not profile rows that miss a target")

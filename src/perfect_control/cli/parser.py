@@ -13,6 +13,7 @@ import argparse
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from .. import __version__
 from . import commands
 from .inputs import PROG, SPEC_HELP, UsageError, controller_list, parse_controller_spec, positive_int
 
@@ -225,6 +226,7 @@ def build_parser() -> argparse.ArgumentParser:
         + "\n\nexit codes: 0 success, 1 a disagreement or solver failure found, 2 bad input",
     )
     parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+    parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser, required=True)
     for name, command in COMMANDS.items():
         p = sub.add_parser(
