@@ -128,13 +128,23 @@ def format_summary(runs: list[ExampleRun]) -> str:
                 str(r.rank_CB),
                 "yes" if r.theorem_conditions else "no",
                 "-" if r.deadbeat_steps is None else f"{r.deadbeat_steps} steps",
-                f"{r.max_pole_magnitude:.1e}",
+                "0 (nilpotent)" if r.deadbeat_steps is not None else f"{r.max_pole_magnitude:.1e}",
                 f"{r.zero_ref_max_output:.1e}",
                 f"{r.projection_error:.1e}",
                 f"{r.reference_gap:.3f}",
             )
         )
-    return format_table(head, rows)
+    legend = (
+        "Thm 2: rank B = rank C = n (the paper's conditions for a deadbeat loop); deadbeat in: steps until "
+        "the closed loop's state is zero",
+        "max|pole|: largest closed-loop pole magnitude; 0 (nilpotent): all poles are zero, the computed ones "
+        "(up to ~1e-6) are rounding of zero poles",
+        "y_ref=0: max|y|, k>=d: the output from the delay on, reference zero; y_ref!=0: the output's distance "
+        "from P y_ref,",
+        "  P = C C^+ the projection onto range(C), where the output settles; max|y-y_ref|: the gap to y_ref "
+        "itself (Theorem 1: not zero)",
+    )
+    return format_table(head, rows) + "\n" + "\n".join(legend)
 
 
 def figure_caption(run: ExampleRun, zero_reference: bool, level: float = REFERENCE_LEVEL) -> str:

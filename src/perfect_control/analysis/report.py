@@ -99,14 +99,27 @@ _TEXT_COLUMNS: tuple[tuple[str, str], ...] = (
     ("verdict", "verdict"),
     ("max_du", "max|du|"),
     ("max_dy", "max|dy|"),
-    ("max_du_kernel", "|du| ker"),
-    ("max_du_range", "|du| range"),
-    ("cost_difference", "dJ"),
+    ("max_du_kernel", "du in ker(CB)"),
+    ("max_du_range", "du in range(CB')"),
+    ("cost_difference", "J - J_law"),
     ("run_max_dy", "run max|dy|"),
-    ("time_per_step", "t/step"),
+    ("time_per_step", "time/step"),
     ("solver", "solver"),
     ("status", "status"),
 )
+
+
+#: What the column titles mean, printed under the tables (each entry names its column).
+_LEGEND = (
+    "du = u - u_law and dy = y(k+d) - y_law(k+d): the controller against the law asked at the same state; "
+    "max over the steps, Euclidean norms",
+    "du in ker(CB): the part of du that CB maps to zero (another minimiser: same y(k+d)); "
+    "du in range(CB'): the part that changes y(k+d)",
+    "J - J_law: cost J = ||y(k+d) - y_ref||^2 minus the law's, at the step where it is largest "
+    "(negative: lower than the law's)",
+    "time/step: mean wall time of one control call",
+)
+_RUN_LEGEND = "run max|dy|: largest output difference from the law's own closed-loop run"
 
 
 def _cell(value: Any, name: str) -> str:
@@ -183,8 +196,8 @@ class AgreementReport:
         }[self.mode]
         return (
             f"Agreement with {self.reference!r} on {self.plant}: {where}, {self.steps} step(s); "
-            f"rank CB = {self.rank_CB}, sigma_r = {self.sigma_r:.3g}; "
-            f"reference t/step = {format_seconds(self.reference_time_per_step)}\n"
+            f"rank CB = {self.rank_CB}, smallest non-zero singular value sigma_r = {self.sigma_r:.3g}; "
+            f"{self.reference} takes {format_seconds(self.reference_time_per_step)} per step\n"
             f"tolerance: {self.tolerance.describe()} ({self.tolerance.reason})"
         )
 
@@ -194,6 +207,11 @@ class AgreementReport:
         body = [[_cell(getattr(row, n), n) for n, _ in columns] for row in self.rows]
         return heads, body
 
+    def legend(self) -> list[str]:
+        """The lines that define the table's column titles."""
+        extra = [_RUN_LEGEND] if self.mode == "closed-loop" else []
+        return [*_LEGEND[:3], *extra, _LEGEND[3]]
+
     def _notes(self) -> list[str]:
         return [
             f"{row.controller}: {row.verdict} at step {row.failed_step}: {row.message}"
@@ -202,7 +220,7 @@ class AgreementReport:
         ]
 
     def __str__(self) -> str:
-        lines = [self.header(), format_table(*self._table_cells())]
+        lines = [self.header(), format_table(*self._table_cells()), *self.legend()]
         notes = self._notes()
         if notes:
             lines.append("notes:")
@@ -212,7 +230,7 @@ class AgreementReport:
     def to_markdown(self) -> str:
         """A Markdown section: the header as text, the table, the notes of rejected/failed rows."""
         lines = [line + "  " for line in self.header().splitlines()]
-        lines += ["", markdown_table(*self._table_cells())]
+        lines += ["", markdown_table(*self._table_cells()), "", *(f"- {line}" for line in self.legend())]
         notes = self._notes()
         if notes:
             lines += ["", *(f"- {n}" for n in notes)]

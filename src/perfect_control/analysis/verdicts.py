@@ -130,8 +130,9 @@ class AgreementTolerance:
 
         return (
             f"agrees: max||du|| <= {part(self.u_atol, self.u_rtol, 'max||u_law||')}; "
-            f"in ker(CB): max||du_range|| <= {part(self.range_atol, self.range_rtol, 'max||u_law||')}; "
-            f"same cost: max|dJ| <= {part(self.cost_atol, self.cost_rtol, 'max||r||^2')}"
+            f"not minimum-norm (another minimiser): du in range(CB') "
+            f"<= {part(self.range_atol, self.range_rtol, 'max||u_law||')} "
+            f"and |J - J_law| <= {part(self.cost_atol, self.cost_rtol, 'max||r||^2')}"
         )
 
 

@@ -212,7 +212,16 @@ def cmd_diagnose(args) -> int:
     dz = plant.n + (plant.delay - 1) * plant.nu
     verdict = f"deadbeat: the augmented state is zero after {steps} steps" if steps else "not deadbeat"
     print(f"closed loop under the law, on z = [x; u(k-1); ...; u(k-d+1)] (dimension {dz}): {verdict}")
-    print(f"max |pole| = {np.abs(poles).max():.3e}  (a nilpotent loop's poles show as ~eps^(1/m), not exact zeros)")
+    if steps:
+        print(
+            f"closed-loop poles: all {len(poles)} are 0 (a nilpotent loop: the computed values, "
+            f"|p| <= {np.abs(poles).max():.1e}, are rounding of zero poles; an eigenvalue solver "
+            "returns an m-fold zero pole perturbed by about eps^(1/m))"
+        )
+        return EXIT_OK
+    largest = np.abs(poles).max()
+    stability = "stable: every |pole| < 1" if largest < 1 else "UNSTABLE: a pole has |pole| >= 1"
+    print(f"closed-loop poles, largest first (largest |pole| = {largest:.3e}, {stability}):")
     for line in _format_poles(poles):
         print(f"  {line}")
     return EXIT_OK

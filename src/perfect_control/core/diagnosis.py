@@ -104,7 +104,14 @@ class Diagnosis:
         sv = ", ".join(f"{s:.3g}" for s in self.singular_values_CB)
         yes = {True: "yes", False: "no"}
         margin = self.rank_decision_margin
-        close = f"; close call, margin {margin:.2g}" if margin < 100 else ""
+        close = (
+            f"; values below it count as zero; a close call: the nearest singular value is only {margin:.2g}x "
+            "from it, a small change of the data or of tol would change rank CB"
+            if margin < 10
+            else f"; values below it count as zero, the nearest is {margin:.2g}x from it"
+            if np.isfinite(margin)
+            else "; values below it count as zero"
+        )
         rows = [
             ("sizes", f"n = {self.n}, nu = {self.nu}, ny = {self.ny}, delay d = {self.delay}"),
             ("rank B, rank C, rank CB", f"{self.rank_B}, {self.rank_C}, {self.rank_CB}"),
