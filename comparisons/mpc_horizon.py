@@ -170,6 +170,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="comparison-output", help="output folder (default: comparison-output/)")
     p.add_argument("--steps", type=int, default=30, help="closed-loop steps (default: 30)")
     p.add_argument("--horizons", default="1-50", help="horizons, e.g. 1-50 or 1,5,20 (default: 1-50)")
+    p.add_argument(
+        "--verbose", action="store_true", help="print every horizon (default: a few; the CSV file has all of them)"
+    )
     return p
 
 
@@ -194,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
     cases.append((*slow_plant(), False))
     studies: list[HorizonStudy] = []
     checks: list[Check] = []
-    shown = set(TABLE_HORIZONS) | {horizons[0], horizons[-1]}
+    shown = set(horizons) if args.verbose else set(TABLE_HORIZONS) | {horizons[0], horizons[-1]}
     md = [f"# MPC horizon study (Q = I, R = {R_WEIGHT:g} I, R_delta = 0, {args.steps} steps, y_ref = 0)", ""]
     for plant, x0, paper in cases:
         study = compare_horizons(plant, x0, horizons, args.steps, Q=1.0, R=R_WEIGHT, R_delta=0.0)

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import textwrap
 from collections.abc import Sequence
 from dataclasses import astuple, dataclass, fields
 from pathlib import Path
@@ -482,7 +483,7 @@ def drift_summary(rows: Sequence[ComparisonRow]) -> list[str]:
 
 def pivot(rows: Sequence[ComparisonRow]) -> tuple[list[str], list[list[str]]]:
     """Per solver x formulation: outcome counts, largest errors over the answered runs, median time."""
-    heads = ["solver", "formulation", "runs", *OUTCOMES, "max|du|", "max|du| range", "max|dy|", "median t/step"]
+    heads = ["solver", "formulation", "runs", *OUTCOMES, "max|du|", "range part", "max|dy|", "time/step"]
     body = []
     for s in dict.fromkeys(r.solver for r in rows):
         for f in FORMULATIONS:
@@ -643,19 +644,35 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="comparison-output", help="output folder (default: comparison-output/)")
     p.add_argument("--quick", action="store_true", help=f"{QUICK_SHAPES} random plants, {QUICK_STEPS} steps")
     p.add_argument("--solvers", default=None, help="comma-separated subset of the available solvers")
+    p.add_argument(
+        "--verbose",
+        action="store_true",
+        help="print every table in full (default: a summary of lines <= 120 characters; the files have everything)",
+    )
     return p
 
 
+#: Width of the default (summary) output.
+WIDTH = 120
+
+#: Printed under the per-solver table: what its columns mean.
+PIVOT_LEGEND = (
+    "max|du|, max|dy|: largest ||u - u_law||, ||y(k+d) - y_law(k+d)|| over the answered runs; range part: of du,"
+    " in range(CB'); time/step: median wall time of one control call"
+)
+
+
 def _plant_table(plants) -> tuple[list[str], list[list[str]]]:
-    heads = ["plant", "n", "nu", "ny", "d", "rank B", "rank C", "rank CB", "sigma(CB)", "Thm 2", "law poles (computed)"]
+    heads = ["plant", "n", "nu", "ny", "d", "rank B", "rank C", "rank CB", "sigma(CB)", "Thm 2", "law poles"]
     body = []
     for p in plants:
         dg = p.diagnose()
-        poles = np.abs(PerfectControl(p).closed_loop_poles()).max()
+        law = PerfectControl(p)
+        poles = "0 (nilpotent)" if law.deadbeat_steps() else f"|.| <= {np.abs(law.closed_loop_poles()).max():.2g}"
         sv = " ".join(f"{v:.2g}" for v in dg.singular_values_CB)
         body.append(
             [p.name, str(p.n), str(p.nu), str(p.ny), str(p.delay), str(dg.rank_B), str(dg.rank_C), str(dg.rank_CB)]
-            + [sv, "yes" if dg.theorem_conditions else "no", f"|.| <= {poles:.2g}"]
+            + [sv, "yes" if dg.theorem_conditions else "no", poles]
         )
     return heads, body
 
@@ -681,41 +698,71 @@ def main(argv: list[str] | None = None) -> int:
     case_list = cases(args.quick)
     plants = {c.plant.name: c.plant for c in case_list}
 
-    print(f"solvers: {', '.join(solvers)}")
-    print(f"runs: {len(case_list)} ({len(plants)} plants x zero/varying reference), {steps} closed-loop steps each\n")
-    print(format_table(*_plant_table(plants.values())))
+    verbose = args.verbose
+
+    def say(text: str = "") -> None:
+        """Print; in the default summary mode a line longer than WIDTH characters is wrapped."""
+        if not verbose:
+            text = "\n".join(
+                line if len(line) <= WIDTH else textwrap.fill(line, WIDTH, subsequent_indent="  ")
+                for line in text.split("\n")
+            )
+        print(text)
+
+    say(f"solvers: {', '.join(solvers)}")
+    say(f"runs: {len(case_list)} ({len(plants)} plants x zero/varying reference), {steps} closed-loop steps each\n")
+    say(format_table(*_plant_table(plants.values())))
     rows = run_table(case_list, solvers, steps)
     body = [_main_cells(r) for r in rows]
-    print()
-    print(format_table(_MAIN_COLUMNS, body))
     counts = {o: sum(r.outcome == o for r in rows) for o in OUTCOMES}
-    print(f"\n{len(rows)} rows: " + ", ".join(f"{counts[o]} {o}" for o in OUTCOMES))
     rejections = rejection_summary(rows)
-    if rejections:
-        print("\nrejections (solver / formulation):")
-        print("\n".join(f"  {line}" for line in rejections))
     accuracy = accuracy_summary(rows)
-    if accuracy:
-        print("\noutside the expectation (accuracy = explained by the solver's accuracy, see explain()):")
-        print("\n".join(f"  {line}" for line in accuracy))
     drift = drift_summary(rows)
-    if drift:
-        print(f"\nclosed-loop drift (the run's outputs leave the law's run by more than {DRIFT:g}):")
-        print("\n".join(f"  {line}" for line in drift))
+    if verbose:
+        say()
+        say(format_table(_MAIN_COLUMNS, body))
+    else:
+        failed = [[r.plant, r.reference, r.formulation, r.solver, r.got] for r in rows if r.outcome == "FAIL"]
+        if failed:
+            say("\nrows that did not meet their expectation:")
+            say(format_table(["plant", "y_ref", "formulation", "solver", "got"], failed))
+    tally = ", ".join(f"{counts[o]} {o}" for o in OUTCOMES)
+    say(f"\n{len(rows)} rows (plant x reference x formulation x solver): {tally}")
+    if verbose:
+        if rejections:
+            say("\nrejections (solver / formulation):")
+            say("\n".join(f"  {line}" for line in rejections))
+        if accuracy:
+            say("\noutside the expectation (accuracy = explained by the solver's accuracy, see explain()):")
+            say("\n".join(f"  {line}" for line in accuracy))
+        if drift:
+            say(f"\nclosed-loop drift (the run's outputs leave the law's run by more than {DRIFT:g}):")
+            say("\n".join(f"  {line}" for line in drift))
+    else:
+        say(
+            f"{len(rejections)} solver/formulation pairs rejected some runs, {len(accuracy)} had runs outside the "
+            f"expectation explained by solver accuracy, {len(drift)} drifted from the law's run by more than {DRIFT:g}"
+            " (--verbose or the .md file lists them)"
+        )
     heads, pbody = pivot(rows)
-    print("\nper solver and formulation, over all runs:")
-    print(format_table(heads, pbody))
+    say("\nper solver and formulation, over all runs:")
+    say(format_table(heads, pbody))
+    say(PIVOT_LEGEND)
 
     plant_c, x0_c = paper_example("C")
     y_ref_c = np.ones(plant_c.ny)
     points = tikhonov_curve(plant_c, x0_c, y_ref_c, solvers, QUICK_TIKHONOV_EPS if args.quick else TIKHONOV_EPS)
     theads, tbody = _tikhonov_table(points, solvers)
     takeover = ", ".join(f"{s} {_eps_text(takeover_eps(points, s))}" for s in solvers)
-    print(
-        "\nTikhonov curve on paper-c (x0, zero history, y_ref = 1): ||u - u_law|| (* = solver accuracy has taken over)"
-    )
-    print(format_table(theads, tbody))
-    print(f"largest eps where solver accuracy takes over: {takeover}")
+    if verbose:
+        say(
+            "\nTikhonov curve on paper-c (x0, zero history, y_ref = 1): ||u - u_law|| "
+            "(* = solver accuracy has taken over)"
+        )
+        say(format_table(theads, tbody))
+        say(f"largest eps where solver accuracy takes over: {takeover}")
+    else:
+        say(f"\nTikhonov on paper-c, the largest eps where solver accuracy takes over from the bias bound: {takeover}")
 
     write_main_csv(rows, out / "qp_vs_analytic.csv")
     _write_tikhonov_csv(points, out / "tikhonov_curve.csv")
@@ -731,11 +778,11 @@ def main(argv: list[str] | None = None) -> int:
         md += ["## Outside the expectation", "", *(f"- {line}" for line in accuracy), ""]
     if drift:
         md += ["## Closed-loop drift", "", *(f"- {line}" for line in drift), ""]
-    md += ["## Per solver and formulation", "", markdown_table(heads, pbody), ""]
+    md += ["## Per solver and formulation", "", markdown_table(heads, pbody), "", PIVOT_LEGEND, ""]
     md += ["## Tikhonov curve (paper-c)", "", markdown_table(theads, tbody), ""]
     md += [f"Largest eps where solver accuracy takes over: {takeover}", ""]
     (out / "qp_vs_analytic.md").write_text("\n".join(md), encoding="utf-8")
-    print(f"\nwrote {out}/qp_vs_analytic.csv, qp_vs_analytic.md, tikhonov_curve.csv, tikhonov_curve.png")
+    say(f"\nwrote {out}/qp_vs_analytic.csv, qp_vs_analytic.md, tikhonov_curve.csv, tikhonov_curve.png")
 
     if counts["FAIL"]:
         print(f"\nUNEXPECTED: {counts['FAIL']} row(s) did not meet their expectation", file=sys.stderr)

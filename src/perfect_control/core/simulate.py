@@ -84,7 +84,7 @@ class Trajectory:
 
     @property
     def time(self) -> np.ndarray:
-        """The time indices ``0 ... steps`` of ``x`` and ``y``."""
+        """The time indices ``k = 0, 1, ..., steps`` of ``x`` and ``y``."""
         return np.arange(self.steps + 1)
 
     @property

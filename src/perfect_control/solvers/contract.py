@@ -36,7 +36,7 @@ __all__ = [
 
 @dataclass(frozen=True)
 class QPProblem:
-    """``min 1/2 z'Pz + q'z  s.t.  l <= A z <= u`` with ``P`` (nz, nz) symmetric PSD, ``A`` (m, nz).
+    """``min 1/2 z'Pz + q'z  subject to  l <= A z <= u`` with ``P`` (nz, nz) symmetric PSD, ``A`` (m, nz).
 
     ``P`` and ``A`` are scipy CSC matrices (upper triangle of ``P`` is what
     OSQP reads; adapters symmetrise as their solver needs).
