@@ -147,6 +147,24 @@ html_show_sourcelink = False
 html_copy_source = False
 
 
+def _data_docstring(app, what, name, obj, options, lines):
+    """A top-level constant shows its ``#:`` comment from the module that defines it, not its type's docstring."""
+    if what != "data" or not name.startswith("perfect_control.") or name.count(".") != 1:
+        return
+    from sphinx.pycode import ModuleAnalyzer
+
+    short = name.split(".", 1)[1]
+    for module in list(sys.modules.values()):
+        modname = getattr(module, "__name__", "")
+        if modname.startswith("perfect_control.") and short in getattr(module, "__all__", ()):
+            if getattr(module, short, None) is obj:
+                comment = ModuleAnalyzer.for_module(modname).find_attr_docs().get(("", short))
+                if comment:
+                    lines[:] = list(comment)
+                    return
+
+
 def setup(app):
+    app.connect("autodoc-process-docstring", _data_docstring)
     app.connect("autodoc-skip-member", _skip_member)
     app.connect("source-read", _add_optional_pages)

@@ -27,7 +27,7 @@ print(report)
 # %%
 # The differences per controller: ``||u - u_law||`` and ``||y(k+d) - y_law(k+d)||``. The
 # least-squares answer is far from the law's input but gives the same output.
-rows = list(report)
+rows = [r for r in report if r.controller != "law"]
 fig = plot_agreement(
     [r.controller for r in rows],
     [r.max_du for r in rows],

@@ -46,6 +46,7 @@ _DATA = {
     ),
 }
 
+#: The names of the paper's examples, ``("A", "B", "C")`` (Section V), as :func:`paper_example` takes them.
 PAPER_EXAMPLES: tuple[str, ...] = tuple(_DATA)
 
 
