@@ -396,7 +396,7 @@ def run_table(case_list: Sequence[Case], solvers: Sequence[str], steps: int) -> 
     return out
 
 
-_MAIN_COLUMNS = ("plant", "y_ref", "formulation", "solver", "expected", "got", "tolerance", "outcome", "t/step")
+_MAIN_COLUMNS = ("plant", "y_ref", "formulation", "solver", "expected", "got", "tolerance", "outcome", "time/step")
 OUTCOMES = ("pass", "rejected", "accuracy", "FAIL")
 
 

@@ -47,6 +47,7 @@ extensions = [
 
 source_suffix = {".rst": "restructuredtext", ".md": "markdown"}
 root_doc = "index"
+smartquotes = False  # command lines ("--toml") must not become en dashes
 exclude_patterns = ["_build", "README.md", "examples/README.txt", "auto_examples/*.ipynb", "auto_examples/*.py"]
 templates_path = ["_templates"]
 
@@ -164,7 +165,32 @@ def _data_docstring(app, what, name, obj, options, lines):
                     return
 
 
+def _examples_as_literal_blocks():
+    """The parser's epilogs ("examples:" and indented command lines) shown as code, not as a paragraph.
+
+    sphinx-argparse reads each epilog as reStructuredText, which would join the lines of the
+    examples into one paragraph; a literal block keeps them as the ``--help`` text shows them.
+    """
+    import sphinxarg.ext
+
+    original = sphinxarg.ext.parse_parser
+
+    def parse_parser(*args, **kwargs):
+        data = original(*args, **kwargs)
+        stack = [data]
+        while stack:
+            item = stack.pop()
+            epilog = item.get("epilog") or ""
+            if epilog.startswith("examples:\n"):
+                item["epilog"] = "examples::\n\n" + epilog.split("\n", 1)[1]
+            stack.extend(item.get("children", []))
+        return data
+
+    sphinxarg.ext.parse_parser = parse_parser
+
+
 def setup(app):
+    _examples_as_literal_blocks()
     app.connect("autodoc-process-docstring", _data_docstring)
     app.connect("autodoc-skip-member", _skip_member)
     app.connect("source-read", _add_optional_pages)
