@@ -20,9 +20,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
+import scipy.io as scipy_io
 
 import perfect_control
+from perfect_control import paper_example
 from perfect_control.cli.main import main as cli_main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -148,9 +151,20 @@ def _commands(page: Path) -> list[str]:
 @pytest.mark.parametrize("page", [p for p in PAGES if _commands(p)], ids=lambda p: str(p.relative_to(DOCS)))
 def test_command_line_examples_of_the_pages_run(page, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
-    # pages that use a plant file of their own get paper-c's
+    # pages that use a plant file of their own get paper-c's (as TOML, and as MATLAB saves it in a .mat)
     assert cli_main(["examples", "--toml", "paper-c"]) == 0
     (tmp_path / "my-plant.toml").write_text(capsys.readouterr().out)
+    plant, _ = paper_example("C")
+    scipy_io.savemat(
+        tmp_path / "plant.mat",
+        {"A": plant.A, "B": plant.B, "C": plant.C, "D": np.zeros((plant.ny, plant.nu)), "Ts": 1.0,
+         "InputDelay": float(plant.delay - 1)},
+    )
+    # a TOML block that names its file in its first line ("# wood-berry.toml") is that file
+    for block in _blocks(page, "toml"):
+        first = block.splitlines()[0].strip() if block.strip() else ""
+        if first.startswith("# ") and first.endswith(".toml"):
+            (tmp_path / first[2:]).write_text(block)
     for line in _commands(page):
         argv = shlex.split(line)[1:]
         target = None

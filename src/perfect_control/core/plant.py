@@ -51,17 +51,19 @@ class Plant:
     name, description:
         Free text used in tables and figures.
 
-    Per-channel delays (``delay = [d_1, ..., d_nu]`` or ``input_delay = [m_1, ...]``)
-    are realised exactly: the smallest is the plant's ``delay``, the rest delay-line
-    states after the model's states, so ``A``, ``B``, ``C`` and ``n`` are those of the
-    realised plant (:attr:`structure` says how; :meth:`lift_state` turns a model
-    state into a realised one). The law and MPC act on that realised state.
-
     Raises
     ------
     DimensionError, NonFiniteError, InvalidTypeError, InvalidParameterError
         On inconsistent shapes, NaN/inf, complex or text entries, or a delay
         that is not an integer >= 1.
+
+    Notes
+    -----
+    Per-channel delays (``delay`` or ``input_delay`` given one per input) are
+    realised exactly: the smallest is the plant's ``delay``, the rest delay-line
+    states after the model's states, so ``A``, ``B``, ``C`` and ``n`` are those of the
+    realised plant (:attr:`structure` says how; :meth:`lift_state` turns a model
+    state into a realised one). The law and MPC act on that realised state.
     """
 
     def __init__(
@@ -238,6 +240,8 @@ class Plant:
             ``InputDelay`` / ``IODelay``). Dead times that are not multiples of
             ``dt`` are realised exactly (:meth:`from_continuous`).
 
+        Notes
+        -----
         The realisation (per-element canonical forms, reduced to a minimal
         one, dead times as the common delay and delay lines) is described in
         :mod:`perfect_control.core.transfer`.
