@@ -138,8 +138,12 @@ class MPCPlan:
         w = self._weights
         e = self.y - self.y_ref
         du = np.diff(np.vstack([self.u_prev, self.u]), axis=0)
-        J = np.einsum("ij,jk,ik->", e, w.Q, e) + np.einsum("ij,jk,ik->", self.u, w.R, self.u)
+        J = np.einsum("ij,jk,ik->", e[:-1], w.Q, e[:-1]) + float(e[-1] @ w.terminal_output_weight @ e[-1])
+        J += np.einsum("ij,jk,ik->", self.u, w.R, self.u)
         J += np.einsum("ij,jk,ik->", du, w.R_delta, du)
+        dev = self._qp.terminal_deviation(self._theta, self._z)
+        if dev is not None:
+            J += float(dev @ w.P_N @ dev)
         if self._bounds.output_constraints == "soft" and np.isfinite(self._bounds.soft_weight):
             s = self.violation[:, self._bounds.bounded_outputs]
             J += self._bounds.soft_weight * float(np.sum(s + s * s))
@@ -219,6 +223,15 @@ class MPC:
         Options passed to the solver (override the package's accurate defaults).
     verbose:
         Let the solver print.
+    terminal_weight:
+        ``None`` (default: ``Q`` at the last predicted step too), a weight on the
+        output error ``y(k+d+N-1) - y_ref(k+d+N-1)`` that replaces ``Q`` there
+        (MATLAB's terminal weight; OSQP's MPC example's ``QN`` when ``C = I``),
+        or ``"lqr"``: ``(x - x_s)' P (x - x_s)`` on the last predicted state,
+        ``P`` the DARE solution of :func:`~perfect_control.mpc.settings.lqr_terminal_weight`
+        (needs ``R > 0``) and ``x_s`` the steady state of the last previewed
+        reference. With ``"lqr"``, ``R_delta = 0`` and no active bound the first
+        move is the infinite-horizon LQR's at every ``N``.
 
     Raises
     ------
@@ -282,13 +295,14 @@ class MPC:
         solver: str = "osqp",
         solver_options: dict[str, Any] | None = None,
         verbose: bool = False,
+        terminal_weight=None,
     ) -> None:
         from ..solvers import make_solver  # looked up at call time: CasADi and the solvers load lazily
 
         self.plant = plant = as_plant(plant)
         self.horizon = N = as_positive_int(horizon, "horizon")
         options = as_solver_options(solver_options)
-        self.weights = mpc_weights(plant, Q, R, R_delta)
+        self.weights = mpc_weights(plant, Q, R, R_delta, terminal_weight)
         self.bounds = mpc_bounds(
             plant,
             u_min=u_min,

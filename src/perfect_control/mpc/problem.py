@@ -73,6 +73,7 @@ __all__ = [
     "condensed_qp",
     "sparse_qp",
     "input_hessian",
+    "steady_state_map",
     "default_variant",
     "FORMULATIONS",
     "VARIANTS",
@@ -144,6 +145,11 @@ class MPCQP:
     output_theta, output_z:
         The predicted outputs ``vec(Y) = output_theta @ theta + output_z @ z``
         (time-major, ``y(k+d)`` first).
+    terminal_theta, terminal_z:
+        With a state terminal weight (``terminal_weight="lqr"``): the deviation
+        ``x(k+d+N-1) - x_s = terminal_theta @ theta + terminal_z @ z`` of the
+        last predicted state from the steady state of the last previewed
+        reference; ``None`` otherwise.
     """
 
     parametric: ParametricQP
@@ -158,6 +164,8 @@ class MPCQP:
     output_block: slice
     output_theta: np.ndarray
     output_z: sp.csr_matrix
+    terminal_theta: np.ndarray | None = None
+    terminal_z: sp.csr_matrix | None = None
 
     # ------------------------------------------------------------ the QP data
     @property
@@ -230,6 +238,12 @@ class MPCQP:
         y = self.output_theta @ theta + self.output_z @ z
         return y.reshape(self.horizon, self.ny)
 
+    def terminal_deviation(self, theta: np.ndarray, z: np.ndarray) -> np.ndarray | None:
+        """``x(k+d+N-1) - x_s`` (state terminal weight only; ``None`` otherwise)."""
+        if self.terminal_theta is None:
+            return None
+        return self.terminal_theta @ theta + self.terminal_z @ z
+
     def __repr__(self) -> str:
         p = self.problem
         return (
@@ -270,9 +284,56 @@ def input_hessian(Gamma: np.ndarray, weights: MPCWeights, horizon: int) -> np.nd
     N = horizon
     nu = weights.R.shape[0]
     D = _difference_operator(N, nu).toarray()
-    Qb = np.kron(np.eye(N), weights.Q)
+    Qb = _output_weights(weights, N).toarray()
     Hm = Gamma.T @ Qb @ Gamma + np.kron(np.eye(N), weights.R) + D.T @ np.kron(np.eye(N), weights.R_delta) @ D
     return Hm + Hm.T  # = 2 Hm, symmetrised
+
+
+def _output_weights(weights: MPCWeights, N: int) -> sp.csr_matrix:
+    """``blkdiag(Q, ..., Q, Q_last)``: ``Q_last`` is the terminal output weight (``Q`` unless one is given)."""
+    Q_last = sp.csr_matrix(weights.terminal_output_weight)
+    if N == 1:
+        return Q_last
+    return sp.block_diag([sp.kron(sp.eye(N - 1), sp.csr_matrix(weights.Q)), Q_last], format="csr")
+
+
+def steady_state_map(plant: Plant) -> tuple[np.ndarray, np.ndarray]:
+    """``(Mx, Mu)``: the steady state ``x_s = Mx r``, ``u_s = Mu r`` of a constant output ``r``.
+
+    The minimum-norm solution of ``x_s = A x_s + B u_s``, ``C x_s = r``
+    (``pinv([[I - A, -B], [C, 0]])``): exact where ``r`` is reachable, the
+    least-squares compromise where it is not (more outputs than inputs, or
+    a transmission zero at 1). The delay does not change a steady state.
+    """
+    n, nu, ny = plant.n, plant.nu, plant.ny
+    K = np.block([[np.eye(n) - plant.A, -plant.B], [plant.C, np.zeros((ny, nu))]])
+    M = np.linalg.pinv(K)[:, n:]
+    return M[:n], M[n:]
+
+
+def _last_state_maps(plant: Plant, L: _Layout) -> tuple[np.ndarray, np.ndarray]:
+    """``(Xtheta, XU)`` with ``x(k+d+N-1) = Xtheta theta + XU U`` (numpy, from ``A, B`` directly).
+
+    ``x(k+d) = A^d x + sum_p A^p B u(k-p) + B u(k)``, then ``x(k+d+i) = A x(k+d+i-1) + B u(k+i)``.
+    """
+    n, N = L.n, L.N
+    sx, sp_, _, _ = L.slices
+    Ad, Hx = Plant(plant.A, plant.B, np.eye(n), L.d).free_response_matrices
+    AN = np.linalg.matrix_power(plant.A, N - 1)
+    Xtheta = np.zeros((n, L.n_theta))
+    Xtheta[:, sx] = AN @ Ad
+    Xtheta[:, sp_] = AN @ Hx
+    XU = np.hstack([np.linalg.matrix_power(plant.A, N - 1 - i) @ plant.B for i in range(N)])
+    return Xtheta, XU
+
+
+def _terminal_target_theta(plant: Plant, L: _Layout) -> np.ndarray:
+    """``x_s`` of the last previewed reference ``y_ref(k+d+N-1)`` as a map from theta."""
+    Mx, _ = steady_state_map(plant)
+    T = np.zeros((L.n, L.n_theta))
+    start = L.slices[2].start + (L.N - 1) * L.ny
+    T[:, start : start + L.ny] = Mx
+    return T
 
 
 # --------------------------------------------------------------------------- the formulations' data
@@ -280,7 +341,9 @@ def input_hessian(Gamma: np.ndarray, weights: MPCWeights, horizon: int) -> np.nd
 class _Formulation:
     """What distinguishes a formulation: its core variables ``z_core = [U; X]``, the predicted outputs
     ``Y = Ytheta theta + Yz z_core`` and its equality rows ``eq_A z_core = eq_theta theta`` (the dynamics
-    of the sparse formulation; none for the condensed one)."""
+    of the sparse formulation; none for the condensed one). ``Xz``, ``Xtheta``: the deviation of the last
+    predicted state from its target, ``x(k+d+N-1) - x_s = Xtheta theta + Xz z_core``, built only for a
+    state terminal weight."""
 
     name: str
     layout: _Layout
@@ -289,6 +352,8 @@ class _Formulation:
     Ytheta: np.ndarray
     eq_A: sp.csr_matrix
     eq_theta: np.ndarray
+    Xz: sp.csr_matrix | None = None
+    Xtheta: np.ndarray | None = None
 
     @property
     def n_core(self) -> int:
@@ -312,7 +377,7 @@ def _core_cost(form: _Formulation, weights: MPCWeights, variant: str) -> tuple[s
     if variant == "violation":
         return sp.csr_matrix((ncore, ncore)), np.zeros((ncore, nth))
     eye = sp.eye(L.N)
-    Qb = sp.kron(eye, sp.csr_matrix(weights.Q)).tocsr()
+    Qb = _output_weights(weights, L.N)
     Rb = sp.kron(eye, sp.csr_matrix(weights.R))
     Rdb = sp.kron(eye, sp.csr_matrix(weights.R_delta))
     D = _difference_operator(L.N, L.nu)
@@ -322,7 +387,12 @@ def _core_cost(form: _Formulation, weights: MPCWeights, variant: str) -> tuple[s
     P_core = 2.0 * (Yz.T @ Qb @ Yz + S.T @ (Rb + D.T @ Rdb @ D) @ S)
     # The first rate is D U - E u(k-1): its cross term with theta enters q.
     q_theta = 2.0 * (Yz.T @ (Qb @ (form.Ytheta - R_theta))) - 2.0 * (S.T @ (D.T @ (Rdb @ _previous_input_map(L))))
-    return P_core, np.asarray(q_theta)
+    q_theta = np.asarray(q_theta)
+    if weights.P_N is not None:  # (x_last - x_s)' P_N (x_last - x_s), x_last - x_s = Xtheta theta + Xz z_core
+        PN = sp.csr_matrix(weights.P_N)
+        P_core = P_core + 2.0 * (form.Xz.T @ PN @ form.Xz)
+        q_theta = q_theta + 2.0 * np.asarray(form.Xz.T @ (weights.P_N @ form.Xtheta))
+    return P_core, q_theta
 
 
 def _slack_cost(P_core: sp.csr_matrix, q_theta_core: np.ndarray, ns: int, rho: float):
@@ -453,6 +523,11 @@ def _assemble(form: _Formulation, weights: MPCWeights, bounds: MPCBounds, varian
     P.eliminate_zeros()
 
     problem = QPProblem(P=P, q=q0, A=A, l=l0, u=u0)
+    terminal_theta = terminal_z = None
+    if weights.P_N is not None:
+        terminal_theta = np.array(form.Xtheta)
+        terminal_theta.setflags(write=False)
+        terminal_z = sp.hstack([form.Xz, sp.csr_matrix((L.n, ns))]).tocsr()
     parametric = ParametricQP.from_maps(problem, q_theta, l_theta, u_theta, _THETA)
     output_theta = np.array(form.Ytheta)
     output_theta.setflags(write=False)
@@ -469,6 +544,8 @@ def _assemble(form: _Formulation, weights: MPCWeights, bounds: MPCBounds, varian
         output_block=output_block,
         output_theta=output_theta,
         output_z=sp.hstack([form.Yz, sp.csr_matrix((L.N * L.ny, ns))]).tocsr(),
+        terminal_theta=terminal_theta,
+        terminal_z=terminal_z,
     )
 
 
@@ -506,6 +583,10 @@ def condensed_qp(model: PredictionModel, weights: MPCWeights, bounds: MPCBounds,
     Ytheta = np.zeros((L.N * L.ny, L.n_theta))
     Ytheta[:, sx] = model.Phi
     Ytheta[:, sp_] = model.H
+    Xz = Xtheta = None
+    if weights.P_N is not None:
+        Xtheta, XU = _last_state_maps(plant, L)
+        Xz, Xtheta = sp.csr_matrix(XU), Xtheta - _terminal_target_theta(plant, L)
     form = _Formulation(
         name="condensed",
         layout=L,
@@ -514,6 +595,8 @@ def condensed_qp(model: PredictionModel, weights: MPCWeights, bounds: MPCBounds,
         Ytheta=Ytheta,
         eq_A=sp.csr_matrix((0, L.nU)),
         eq_theta=np.zeros((0, L.n_theta)),
+        Xz=Xz,
+        Xtheta=Xtheta,
     )
     return _assemble(form, weights, bounds, default_variant(bounds) if variant is None else variant)
 
@@ -539,6 +622,10 @@ def sparse_qp(plant: Plant, horizon: int, weights: MPCWeights, bounds: MPCBounds
     eq_theta = np.zeros((nX, L.n_theta))
     eq_theta[:n, sx] = Ad
     eq_theta[:n, sp_] = Hx
+    Xz = Xtheta = None
+    if weights.P_N is not None:  # the last block of X is in z
+        Xz = _selector(L.nU + nX, L.nU + nX - n + np.arange(n))
+        Xtheta = -_terminal_target_theta(plant, L)
     form = _Formulation(
         name="sparse",
         layout=L,
@@ -547,5 +634,7 @@ def sparse_qp(plant: Plant, horizon: int, weights: MPCWeights, bounds: MPCBounds
         Ytheta=np.zeros((N * L.ny, L.n_theta)),
         eq_A=eq_A,
         eq_theta=eq_theta,
+        Xz=Xz,
+        Xtheta=Xtheta,
     )
     return _assemble(form, weights, bounds, default_variant(bounds) if variant is None else variant)

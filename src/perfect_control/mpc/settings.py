@@ -20,7 +20,15 @@ from .._validation import as_bounds, as_nonnegative_float, as_weight
 from ..core.plant import Plant
 from ..errors import InvalidParameterError
 
-__all__ = ["MPCWeights", "MPCBounds", "mpc_weights", "mpc_bounds", "OUTPUT_CONSTRAINT_KINDS"]
+__all__ = [
+    "MPCWeights",
+    "MPCBounds",
+    "mpc_weights",
+    "mpc_bounds",
+    "lqr_terminal_weight",
+    "OUTPUT_CONSTRAINT_KINDS",
+    "TERMINAL_WEIGHTS",
+]
 
 #: How output bounds are imposed: with slack variables, or as hard rows.
 OUTPUT_CONSTRAINT_KINDS = ("soft", "hard")
@@ -37,20 +45,94 @@ class MPCWeights:
     Q: np.ndarray
     R: np.ndarray
     R_delta: np.ndarray
+    Q_N: np.ndarray | None = None
+    P_N: np.ndarray | None = None
+    terminal: str = "Q"
+
+    @property
+    def terminal_output_weight(self) -> np.ndarray:
+        """The weight on the output error at the last predicted step: ``Q_N``, ``Q``, or zero when
+        the state weight ``P_N`` (``terminal_weight="lqr"``) replaces it."""
+        if self.P_N is not None:
+            return np.zeros_like(self.Q)
+        return self.Q if self.Q_N is None else self.Q_N
+
+    def describe(self) -> dict[str, Any]:
+        """The weights as plain data (lists), for records, CLI output and result files."""
+        out: dict[str, Any] = {"Q": self.Q.tolist(), "R": self.R.tolist(), "R_delta": self.R_delta.tolist()}
+        out["terminal_weight"] = self.terminal
+        if self.Q_N is not None:
+            out["Q_N"] = self.Q_N.tolist()
+        if self.P_N is not None:
+            out["P_N"] = self.P_N.tolist()
+        return out
 
 
-def mpc_weights(plant: Plant, Q=None, R=None, R_delta=None) -> MPCWeights:
+#: The names ``terminal_weight`` accepts besides a matrix.
+TERMINAL_WEIGHTS = ("lqr",)
+
+
+def lqr_terminal_weight(plant: Plant, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """The stabilising solution ``P`` of the DARE ``P = A'PA - A'PB (R + B'PB)^-1 B'PA + C'QC``.
+
+    ``x' P x`` is the cost-to-go of the unconstrained infinite-horizon LQR
+    from ``x`` (output weight ``Q``, input weight ``R``): the terminal cost
+    that makes an unconstrained MPC with ``R_delta = 0`` equal that LQR at
+    any horizon. Computed with :func:`scipy.linalg.solve_discrete_are`.
+
+    Raises
+    ------
+    InvalidParameterError
+        No stabilising solution: ``R`` singular, ``(A, B)`` not stabilisable or
+        ``(A, Q^1/2 C)`` with unobservable modes on the unit circle.
+    """
+    from scipy.linalg import solve_discrete_are
+
+    A, B, C = plant.A, plant.B, plant.C
+    try:
+        P = solve_discrete_are(A, B, C.T @ Q @ C, R)
+    except (ValueError, np.linalg.LinAlgError) as exc:
+        raise InvalidParameterError(
+            f"terminal_weight='lqr': the Riccati equation (A, B, C'QC, R) has no stabilising solution ({exc}). "
+            "It needs R > 0, (A, B) stabilisable and no unobservable mode of (A, Q^1/2 C) on the unit circle; "
+            "pass a terminal weight matrix instead."
+        ) from None
+    if not np.isfinite(P).all():
+        raise InvalidParameterError("terminal_weight='lqr': the Riccati solution is not finite; pass a matrix.")
+    P = 0.5 * (P + P.T)
+    P.setflags(write=False)
+    return P
+
+
+def mpc_weights(plant: Plant, Q=None, R=None, R_delta=None, terminal_weight=None) -> MPCWeights:
     """Validate the weights. Defaults as in MATLAB's MPC toolbox: ``Q = I``, ``R = 0``, ``R_delta = 0.1 I``.
 
     Each weight may be a scalar ``w`` (meaning ``w I``), a vector (the
     diagonal) or a symmetric PSD matrix. Bad values raise the classes of
     :func:`~perfect_control._validation.as_weight`.
+
+    ``terminal_weight``: ``None`` (``Q`` at the last step too, the default), a
+    weight on the output error that replaces ``Q`` at the last predicted step
+    (as MATLAB's terminal weight, or ``QN`` of OSQP's MPC example when ``C = I``),
+    or ``"lqr"``: the state weight ``P`` of :func:`lqr_terminal_weight` on
+    ``x(k+d+N-1) - x_s`` replaces the output term of the last step (``x_s``
+    the steady state of the last previewed reference, see
+    :func:`~perfect_control.mpc.problem.steady_state_map`).
     """
-    return MPCWeights(
-        Q=as_weight(Q, "Q", plant.ny, 1.0),
-        R=as_weight(R, "R", plant.nu, 0.0),
-        R_delta=as_weight(R_delta, "R_delta", plant.nu, 0.1),
-    )
+    Qm = as_weight(Q, "Q", plant.ny, 1.0)
+    Rm = as_weight(R, "R", plant.nu, 0.0)
+    Rd = as_weight(R_delta, "R_delta", plant.nu, 0.1)
+    if terminal_weight is None:
+        return MPCWeights(Q=Qm, R=Rm, R_delta=Rd)
+    if isinstance(terminal_weight, str):
+        if terminal_weight != "lqr":
+            raise InvalidParameterError(
+                f"terminal_weight must be None, a weight on the outputs or one of {TERMINAL_WEIGHTS}, "
+                f"got {terminal_weight!r}."
+            )
+        return MPCWeights(Q=Qm, R=Rm, R_delta=Rd, P_N=lqr_terminal_weight(plant, Qm, Rm), terminal="lqr")
+    QN = as_weight(terminal_weight, "terminal_weight", plant.ny, 1.0)
+    return MPCWeights(Q=Qm, R=Rm, R_delta=Rd, Q_N=QN, terminal="matrix")
 
 
 @dataclass(frozen=True)
