@@ -194,6 +194,8 @@ def simulate(
     y_ref=None,
     u_history=None,
     disturbance=None,
+    *,
+    preview: bool = True,
 ) -> Trajectory:
     """Run ``controller`` on ``plant`` from ``x0`` for ``steps`` steps.
 
@@ -216,6 +218,14 @@ def simulate(
     disturbance:
         ``w(k)`` added to the state update: an array (steps, n) or a callable
         ``k -> w(k)``.
+    preview:
+        A controller with an integer attribute ``preview`` = P >= 1 (an
+        :class:`~perfect_control.mpc.controller.MPC`: its horizon) is handed
+        the reference preview ``y_ref(k+d), ..., y_ref(k+d+P-1)`` as a (P, ny)
+        array instead of the vector ``y_ref(k+d)``, so it can act on a change
+        of the reference known in advance (rows past the end of an array
+        reference hold its last row). ``preview=False`` hands every controller
+        ``y_ref(k+d)`` alone (the MPC then holds it over its horizon).
 
     Returns
     -------
@@ -226,11 +236,43 @@ def simulate(
         raise InvalidTypeError(
             f"controller must have a method control(x, u_past, y_ref), got {type(controller).__name__}."
         )
-    return _closed_loop(plant, controller, x0, steps, y_ref, u_history, disturbance, check_u=True)
+    ahead = preview_length(controller) if preview else 0
+    return _closed_loop(plant, controller, x0, steps, y_ref, u_history, disturbance, check_u=True, preview=ahead)
+
+
+def preview_length(controller: Any) -> int:
+    """The length P of the reference preview a controller asks for (its ``preview`` attribute), 0 for none."""
+    P = getattr(controller, "preview", None)
+    if isinstance(P, (int, np.integer)) and not isinstance(P, bool) and P >= 1:
+        return int(P)
+    return 0
+
+
+def _previewed(reference: Callable[[int], np.ndarray], P: int):
+    """``(row, ahead)``: ``row`` is ``reference`` evaluated once per time (callables too), ``ahead`` is
+    ``k -> [y_ref(k), ..., y_ref(k+P-1)]`` (P, ny) from the same rows."""
+    cache: dict[int, np.ndarray] = {}
+
+    def row(j: int) -> np.ndarray:
+        r = cache.get(j)
+        if r is None:
+            r = cache[j] = reference(j)
+        return r
+
+    return row, lambda k: np.array([row(k + i) for i in range(P)])
 
 
 def _closed_loop(
-    plant: Plant, controller: Any, x0, steps: int, y_ref, u_history, disturbance, *, check_u: bool
+    plant: Plant,
+    controller: Any,
+    x0,
+    steps: int,
+    y_ref,
+    u_history,
+    disturbance,
+    *,
+    check_u: bool,
+    preview: int = 0,
 ) -> Trajectory:
     """The loop of :func:`simulate`, for a plant and a controller already checked.
 
@@ -245,6 +287,9 @@ def _closed_loop(
     history = np.array(plant.check_history(u_history, "u_history"))
     reference = _reference_function(y_ref, plant, steps)
     w = _disturbance_function(disturbance, plant, steps)
+    ahead = reference
+    if preview:
+        reference, ahead = _previewed(reference, preview)
 
     A, B = plant.A, plant.B
     u_shape = (nu,)
@@ -258,7 +303,7 @@ def _closed_loop(
     for k in range(steps):
         refs[k] = reference(k)
         u_past = inputs[k : k + d - 1][::-1]  # u(k-1), ..., u(k-d+1)
-        u = controller.control(xs[k], u_past, reference(k + d))
+        u = controller.control(xs[k], u_past, ahead(k + d))
         if check_u and not is_exact_finite(u, u_shape):  # the cheap check, else the full one
             u = _checked_input(u, k, controller, nu)
         us[k] = u

@@ -364,6 +364,12 @@ class MPC:
 
     # ------------------------------------------------------------ properties
     @property
+    def preview(self) -> int:
+        """The length of reference preview the controller uses, N: :func:`~perfect_control.core.simulate.simulate`
+        hands it ``y_ref(k+d), ..., y_ref(k+d+N-1)``."""
+        return self.horizon
+
+    @property
     def formulation(self) -> str:
         """``"condensed"`` or ``"sparse"``: the formulation in use."""
         return self.qp.formulation
