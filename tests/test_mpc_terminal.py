@@ -16,7 +16,7 @@ from perfect_control import DimensionError, InvalidParameterError, Plant, simula
 from perfect_control.core.random_plants import random_plant
 from perfect_control.mpc.controller import MPC
 from perfect_control.mpc.examples import osqp_quadcopter
-from perfect_control.mpc.problem import steady_state_map
+from perfect_control.mpc.terminal import steady_state_map
 
 cp = pytest.importorskip("cvxpy")
 

@@ -70,6 +70,9 @@ class Trajectory:
         The plant's delay d.
     dt:
         The plant's sample time, or ``None`` (time in steps).
+    y_measured: (steps+1, ny) or None
+        With measurement noise: what an output-feedback controller measured,
+        ``y + v``; ``None`` otherwise.
     """
 
     x: np.ndarray
@@ -79,6 +82,7 @@ class Trajectory:
     u_history: np.ndarray
     delay: int
     dt: float | None = None
+    y_measured: np.ndarray | None = None
 
     @property
     def t(self) -> np.ndarray:
@@ -196,6 +200,10 @@ def simulate(
     disturbance=None,
     *,
     preview: bool = True,
+    input_disturbance=None,
+    output_disturbance=None,
+    measurement_noise=None,
+    seed: int | None = None,
 ) -> Trajectory:
     """Run ``controller`` on ``plant`` from ``x0`` for ``steps`` steps.
 
@@ -226,6 +234,25 @@ def simulate(
         of the reference known in advance (rows past the end of an array
         reference hold its last row). ``preview=False`` hands every controller
         ``y_ref(k+d)`` alone (the MPC then holds it over its horizon).
+    input_disturbance:
+        ``p_u(k)`` added to the input that reaches the plant, ``B (u(k-d+1) + p_u(k))``:
+        a vector (nu,) held constant, an array (steps, nu) or a callable.
+    output_disturbance:
+        ``p_y(k)`` added to the output, ``y(k) = C x(k) + p_y(k)``: a vector (ny,),
+        an array (steps+1, ny) or a callable. :attr:`Trajectory.y` includes it.
+    measurement_noise:
+        ``v(k)`` added to what an output-feedback controller measures,
+        ``y_m(k) = y(k) + v(k)``: a standard deviation (white Gaussian noise drawn
+        from ``numpy.random.default_rng(seed)``), an array (steps+1, ny) or a callable.
+        Kept in :attr:`Trajectory.y_measured`; ``y`` stays noise-free.
+    seed:
+        The seed of ``measurement_noise`` given as a standard deviation.
+
+    Output feedback
+        A controller with a method ``control_from_output(y, u_past, y_ref)``
+        (:class:`~perfect_control.core.estimation.OutputFeedback`) is handed the
+        measured output ``y_m(k)`` instead of the state; any other controller
+        gets the true state ``x(k)``, and so never sees an output disturbance.
 
     Returns
     -------
@@ -237,6 +264,9 @@ def simulate(
             f"controller must have a method control(x, u_past, y_ref), got {type(controller).__name__}."
         )
     ahead = preview_length(controller) if preview else 0
+    extras = (input_disturbance, output_disturbance, measurement_noise)
+    if callable(getattr(controller, "control_from_output", None)) or any(e is not None for e in extras):
+        return _disturbed_loop(plant, controller, x0, steps, y_ref, u_history, disturbance, extras, seed, ahead)
     return _closed_loop(plant, controller, x0, steps, y_ref, u_history, disturbance, check_u=True, preview=ahead)
 
 
@@ -318,6 +348,97 @@ def _closed_loop(
     for a in (xs, us, ys, refs, history):
         a.setflags(write=False)
     return Trajectory(x=xs, u=us, y=ys, y_ref=refs, u_history=history, delay=d, dt=plant.dt)
+
+
+def _signal(value, name: str, rows: int, size: int) -> Callable[[int], np.ndarray] | None:
+    """A disturbance signal ``k -> vector``: ``None``, a constant vector, an array (rows, size) or a callable."""
+    if value is None:
+        return None
+    if callable(value):
+        return lambda k: as_vector(value(k), f"{name}({k})", size)
+    arr = as_real_array(value, name)
+    if arr.ndim == 1:
+        const = as_vector(arr, name, size)
+        return lambda k: const
+    if arr.shape != (rows, size):
+        raise DimensionError(
+            f"{name} must be a vector of length {size} (constant) or an array of shape ({rows}, {size}), "
+            f"row k at time k; got {arr.shape}."
+        )
+    if not np.isfinite(arr).all():
+        raise NonFiniteError(f"{name} must be finite; it holds NaN or inf.")
+    return lambda k: arr[k]
+
+
+def _noise(value, seed, steps: int, ny: int) -> Callable[[int], np.ndarray] | None:
+    """Measurement noise: a standard deviation (seeded white Gaussian), an array or a callable."""
+    if isinstance(value, (int, float, np.floating, np.integer)) and not isinstance(value, bool):
+        from .._validation import as_nonnegative_float
+
+        sigma = as_nonnegative_float(value, "measurement_noise")
+        table = sigma * np.random.default_rng(seed).standard_normal((steps + 1, ny))
+        return lambda k: table[k]
+    return _signal(value, "measurement_noise", steps + 1, ny)
+
+
+def _disturbed_loop(plant: Plant, controller, x0, steps, y_ref, u_history, disturbance, extras, seed, preview):
+    """The loop of :func:`simulate` with input/output disturbances, measurement noise or output feedback.
+
+    Kept apart from :func:`_closed_loop` (the state-feedback fast path, which
+    it equals when none of these is given).
+    """
+    steps = as_positive_int(steps, "steps")
+    d, n, nu, ny = plant.delay, plant.n, plant.nu, plant.ny
+    x = plant.check_state(x0)
+    history = np.array(plant.check_history(u_history, "u_history"))
+    reference = _reference_function(y_ref, plant, steps)
+    ahead = reference
+    if preview:
+        reference, ahead = _previewed(reference, preview)
+    w = _disturbance_function(disturbance, plant, steps)
+    p_u = _signal(extras[0], "input_disturbance", steps, nu)
+    p_y = _signal(extras[1], "output_disturbance", steps + 1, ny)
+    v = _noise(extras[2], seed, steps, ny)
+    from_output = getattr(controller, "control_from_output", None)
+    from_output = from_output if callable(from_output) else None
+
+    xs, us = np.empty((steps + 1, n)), np.empty((steps, nu))
+    ys, refs = np.empty((steps + 1, ny)), np.empty((steps + 1, ny))
+    measured = np.empty((steps + 1, ny)) if v is not None else None
+    inputs = np.empty((steps + d - 1, nu))
+    inputs[: d - 1] = history[::-1]
+    xs[0] = x
+
+    def output(k: int) -> np.ndarray:
+        y = plant.C @ xs[k]
+        return y if p_y is None else y + p_y(k)
+
+    for k in range(steps):
+        refs[k] = reference(k)
+        ys[k] = output(k)
+        u_past = inputs[k : k + d - 1][::-1]
+        if from_output is not None:
+            ym = ys[k] if v is None else ys[k] + v(k)
+            u = from_output(ym, u_past, ahead(k + d))
+        else:
+            u = controller.control(xs[k], u_past, ahead(k + d))
+        if measured is not None:
+            measured[k] = ys[k] + v(k)
+        if not is_exact_finite(u, (nu,)):
+            u = _checked_input(u, k, controller, nu)
+        us[k] = u
+        inputs[k + d - 1] = u
+        reaching = inputs[k] if p_u is None else inputs[k] + p_u(k)
+        x_next = plant.A @ xs[k] + plant.B @ reaching
+        wk = w(k)
+        xs[k + 1] = x_next if wk is None else x_next + wk
+    refs[steps] = reference(steps)
+    ys[steps] = output(steps)
+    if measured is not None:
+        measured[steps] = ys[steps] + v(steps)
+    for a in (xs, us, ys, refs, history) + (() if measured is None else (measured,)):
+        a.setflags(write=False)
+    return Trajectory(x=xs, u=us, y=ys, y_ref=refs, u_history=history, delay=d, dt=plant.dt, y_measured=measured)
 
 
 def _checked_input(u, k: int, controller: Any, nu: int) -> np.ndarray:

@@ -117,7 +117,7 @@ def mpc_weights(plant: Plant, Q=None, R=None, R_delta=None, terminal_weight=None
     or ``"lqr"``: the state weight ``P`` of :func:`lqr_terminal_weight` on
     ``x(k+d+N-1) - x_s`` replaces the output term of the last step (``x_s``
     the steady state of the last previewed reference, see
-    :func:`~perfect_control.mpc.problem.steady_state_map`).
+    :func:`~perfect_control.mpc.terminal.steady_state_map`).
     """
     Qm = as_weight(Q, "Q", plant.ny, 1.0)
     Rm = as_weight(R, "R", plant.nu, 0.0)
