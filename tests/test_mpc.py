@@ -368,10 +368,13 @@ def test_solver_is_set_up_once_and_only_vectors_are_updated(monkeypatch):
     simulate(plant, mpc, x0, 12)
     assert len(made) == 1 and setups == [True]  # set up once, warm started
     assert len(solves) == 12 and all(kw == ["l", "q", "u"] and not a for a, kw in solves)
-    # prioritised soft output bounds: two QPs, each set up once
-    made.clear(), solves.clear(), setups.clear()
-    simulate(plant, MPC(plant, 10, R=1e-3, u_min=-0.05, u_max=0.05, y_min=-1, y_max=1), x0, 12)
-    assert len(made) == 2 and len(setups) == 2 and len(solves) == 24
+    # prioritised soft output bounds: two QPs, each set up once; one solve a step while the hard
+    # problem is feasible (soft_stages="auto"), two with soft_stages="always"
+    for stages, per_step in (("auto", 1), ("always", 2)):
+        made.clear(), solves.clear(), setups.clear()
+        soft = MPC(plant, 10, R=1e-3, u_min=-0.05, u_max=0.05, y_min=-1, y_max=1, soft_stages=stages)
+        simulate(plant, soft, x0, 12)
+        assert len(made) == 2 and len(setups) == 2 and len(solves) == 12 * per_step
 
 
 def test_solvers_print_nothing(capfd):

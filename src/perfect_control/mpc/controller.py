@@ -69,6 +69,10 @@ DEFAULT_SOFT_WEIGHT = float("inf")
 RELAX_RELATIVE = 1e-6
 RELAX_ABSOLUTE = 1e-9
 
+#: How prioritised soft bounds spend their QPs: ``"auto"`` solves the hard problem first and the two
+#: stages only when it is infeasible; ``"always"`` solves both stages at every step.
+SOFT_STAGES = ("auto", "always")
+
 
 @dataclass(frozen=True, eq=False)
 class MPCPlan:
@@ -205,7 +209,10 @@ class MPC:
         rate bounds), then the MPC cost with the output bounds widened by
         ``s*`` (times ``1 + 1e-6``, see :data:`RELAX_RELATIVE`). The hard
         solution is returned whenever the hard problem is feasible, with no
-        weight to tune. A finite ``rho`` instead solves one
+        weight to tune. With ``soft_stages="auto"`` (default) each step first
+        solves the hard problem and runs the two stages only when it is
+        infeasible, so a step with no bound in the way costs one QP
+        (:attr:`soft_counts` counts both kinds); ``"always"`` runs both stages. A finite ``rho`` instead solves one
         QP with the exact penalty ``rho (s + s^2)``, which returns the hard
         solution only when ``rho`` exceeds the largest multiplier of the
         output constraints and trades violation against cost otherwise. A
@@ -296,11 +303,17 @@ class MPC:
         solver_options: dict[str, Any] | None = None,
         verbose: bool = False,
         terminal_weight=None,
+        soft_stages: str = "auto",
     ) -> None:
         from ..solvers import make_solver  # looked up at call time: CasADi and the solvers load lazily
 
         self.plant = plant = as_plant(plant)
         self.horizon = N = as_positive_int(horizon, "horizon")
+        if soft_stages not in SOFT_STAGES:
+            raise InvalidParameterError(f"soft_stages must be one of {SOFT_STAGES}, got {soft_stages!r}.")
+        self.soft_stages = soft_stages
+        #: Steps solved by one QP (hard problem feasible) and by two (least violation, then the cost).
+        self.soft_counts = {"one_qp": 0, "two_qp": 0}
         options = as_solver_options(solver_options)
         self.weights = mpc_weights(plant, Q, R, R_delta, terminal_weight)
         self.bounds = mpc_bounds(
@@ -444,16 +457,21 @@ class MPC:
         theta = qp.theta(x, up, r, prev)
         first = None
         try:
-            if self.violation_qp is not None:  # prioritised soft bounds: least violation first
+            sol = self._hard_first(theta) if self.violation_qp is not None else None
+            if sol is not None:
+                pass  # the hard problem was feasible: its solution is the prioritised one
+            elif self.violation_qp is not None:  # prioritised soft bounds: least violation first
+                self.soft_counts["two_qp"] += 1
                 first = self.violation_solver.solve(*self.violation_qp.updates(theta))
                 s_star = np.maximum(self.violation_qp.slacks(first.z), 0.0)
                 q, lo, hi = qp.vectors(theta)  # new arrays, widened in place
                 qp.relaxed(
                     lo, hi, s_star * (1.0 + RELAX_RELATIVE) + (RELAX_ABSOLUTE + 10.0 * first.record.primal_residual)
                 )
+                sol = self.solver.solve(q=q, l=lo, u=hi)
             else:
                 q, lo, hi = qp.updates(theta)  # None for a vector that never changes: the solver keeps it
-            sol = self.solver.solve(q=q, l=lo, u=hi)
+                sol = self.solver.solve(q=q, l=lo, u=hi)
         except SolverError as exc:
             self._last_record = exc.record
             if not isinstance(exc, InfeasibleError):
@@ -485,6 +503,19 @@ class MPC:
         )
         self.last_plan = plan
         return plan
+
+    def _hard_first(self, theta: np.ndarray):
+        """Prioritised soft bounds, ``soft_stages="auto"``: solve the hard QP (the second stage with no
+        widening); its solution when it is feasible (one QP), ``None`` when the solver refuses it."""
+        if self.soft_stages != "auto":
+            return None
+        try:
+            q, lo, hi = self.qp.updates(theta)
+            sol = self.solver.solve(q=q, l=lo, u=hi)
+        except SolverError:
+            return None  # infeasible (or the solver gave up on it): the least-violation stage decides
+        self.soft_counts["one_qp"] += 1
+        return sol
 
     def control(self, x, u_past=None, y_ref=None, *, u_prev=None) -> np.ndarray:
         """The input ``u(k)``: the first move of :meth:`plan` (receding horizon).
