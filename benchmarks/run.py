@@ -73,6 +73,11 @@ TOLERANCES: dict[str, tuple[float, str]] = {
     "qp-peer": (1e-6, "OSQP at the package's accurate settings behind another interface (no polishing guarantee)"),
     "mpc-osqp": (1e-6, "the MPC defaults agree with an exact active-set solution to 1e-6"),
     "mpc-cvxpy": (1e-6, "CVXPY's own QP (states kept as variables) solved by OSQP at the package's accurate settings"),
+    "mpc-soft": (
+        1e-6,
+        "soft output bounds that never bind return the hard solution: one QP (soft_stages='auto') or two "
+        "(least violation, then the cost with bounds widened by 1e-6 relative), each to the accurate defaults",
+    ),
     "mpc-do-mpc": (
         1e-3,
         "do-mpc's standard setup is not tightened: IPOPT at its defaults (tol 1e-8, bound_relax_factor 1e-8) "
@@ -609,6 +614,65 @@ def mpc_case(label: str, plant: pc.Plant, x0: np.ndarray, N: int, steps: int) ->
     )
 
 
+def soft_bounds_case(steps: int) -> Case:
+    """OSQP's quadcopter (N = 10) with its state bounds as soft output bounds: one QP a step against two.
+
+    The reference is the hard-bounded MPC's own loop, condensed (its bounds never bind here, so every
+    soft variant must return it). Rows: the hard mode, soft with one QP while the hard problem is
+    feasible (the default), soft with both stages at every step (the earlier behaviour), and the hard
+    mode in the formulation ``"auto"`` does not pick.
+    """
+    from perfect_control.mpc.examples import osqp_quadcopter
+
+    ex = osqp_quadcopter()
+    settings = dict(ex.settings)
+    N = settings.pop("horizon")
+    episode = Episode(ex.plant, ex.x0, steps, np.tile(ex.y_ref, (steps + 2, 1)), None)
+
+    def build(**kw) -> Callable[[], object]:
+        return lambda: MPC(ex.plant, N, **{**settings, **kw})
+
+    reference = episode.run(build(formulation="condensed")())
+    inputs = episode.inputs(reference)
+    auto = MPC(ex.plant, N, **settings).formulation
+    other = "sparse" if auto == "condensed" else "condensed"
+
+    def counts(c) -> str:
+        one, two = c.soft_counts["one_qp"], c.soft_counts["two_qp"]
+        return f"one QP in {one / max(one + two, 1):.0%} of its {one + two} steps (own loop and timing replays)"
+
+    rows = [
+        controller_row(f"MPC hard, {auto}", build(formulation=auto), episode, reference, inputs, "mpc-soft"),
+        controller_row(f"MPC hard, {other}", build(formulation=other), episode, reference, inputs, "mpc-soft",
+                       f"MPC hard, {auto}", note=lambda c: "the formulation 'auto' does not pick"),
+    ]
+    for stages in ("auto", "always"):
+        rows.append(
+            controller_row(
+                f"MPC soft, soft_stages={stages!r}, {auto}",
+                build(formulation=auto, output_constraints="soft", soft_stages=stages),
+                episode,
+                reference,
+                inputs,
+                "mpc-soft",
+                f"MPC hard, {auto}",
+                Target("<=", 1.5) if stages == "auto" else None,
+                note=counts,
+            )
+        )
+    return Case(
+        "Soft output bounds — OSQP quadcopter, N = 10",
+        ex.plant.name,
+        "step",
+        rows,
+        notes=(
+            f"OSQP's quadcopter example (12 states, 4 inputs, its Q = QN, R, bounds), {steps} steps from x0 = 0 "
+            "to altitude 1; its state bounds as output bounds (C = I), hard or soft (prioritised). "
+            "No output bound binds on this run.",
+        ),
+    )
+
+
 # --------------------------------------------------------------------------- profiles of missed targets
 def profile_row(case: Case, name: str, top: int = 8) -> list[str]:
     """cProfile of one row's replay: the functions with the largest own time, as Markdown lines."""
@@ -737,6 +801,8 @@ def build_cases(quick: bool) -> list[tuple[str, Callable[[], Case]]]:
                     ),
                 )
             )
+    soft_steps = 4 if quick else 40
+    makers.append(("Soft output bounds — OSQP quadcopter, N = 10", lambda: soft_bounds_case(soft_steps)))
     return makers
 
 
