@@ -169,3 +169,19 @@ def test_lqr_terminal_weight_without_a_stabilising_solution_is_refused():
     plant = Plant(np.diag([1.5, 0.5]), np.array([[0.0], [1.0]]), np.eye(2), 1)
     with pytest.raises(InvalidParameterError, match="terminal_weight='lqr'"):
         MPC(plant, 3, R=1.0, terminal_weight="lqr")
+
+
+def test_repr_and_settings_show_every_weight_and_the_horizon():
+    ex = osqp_quadcopter(QUAD_QN)
+    s = dict(ex.settings)
+    mpc = MPC(ex.plant, s.pop("horizon"), **s)
+    text = repr(mpc)
+    for part in ("horizon=10", "Q=diag[0, 0, 10,", "R=0.1 I", "R_delta=0,", "terminal_weight=diag[1, 1, 101,"):
+        assert part in text, (part, text)
+    rec = mpc.settings()
+    assert rec["horizon"] == 10 and rec["terminal_weight"] == "matrix" and np.array_equal(rec["Q_N"], QUAD_QN)
+    assert rec["R_delta"] == np.zeros((4, 4)).tolist() and rec["du_min"] == [None] * 4
+    assert rec["u_min"] == pytest.approx(list(np.full(4, 9.6 - 10.5916)))
+    plain = MPC(ex.plant, 3)
+    assert "R_delta=0.1 I" in repr(plain) and "terminal_weight=Q" in repr(plain) and "R=0," in repr(plain)
+    assert "terminal_weight='lqr'" in repr(MPC(ex.plant, 3, R=0.1, terminal_weight="lqr"))

@@ -23,6 +23,30 @@ The last issued input ``u(k-1)``
     :meth:`MPC.control` or :meth:`MPC.plan` to give it explicitly, e.g. when
     the applied input differed from the planned one (saturation elsewhere).
 
+Weights and horizon in other tools (the same controller needs these translations):
+
+- horizon ``N``: python-control ``create_mpc_iosystem`` takes ``timepts`` of
+  length T, and N = T - 2 reproduces it on its aircraft example (6 points,
+  N = 4, no terminal cost); MATLAB ``mpc``: ``PredictionHorizon = N + d - 1``
+  (its model holds the delay as states, so its first d - 1 outputs cannot be
+  moved) and ``ControlHorizon`` equal to it; do-mpc: ``n_horizon = N``.
+- ``Q`` on the outputs: python-control's ``quadratic_cost`` Q (on the states;
+  with ``C = I`` the same); MATLAB ``Weights.OutputVariables`` ``w`` gives
+  ``Q = diag(w**2)`` (MATLAB squares its weights, scale factors 1); do-mpc
+  ``lterm`` (on ``x_k``, ``k = 0 .. N-1``).
+- ``R`` on the inputs (default 0): python-control's R; MATLAB
+  ``Weights.ManipulatedVariables`` ``w``: ``R = diag(w**2)``; do-mpc ``lterm`` in ``u``.
+- ``R_delta`` on the input rate (default ``0.1 I``): python-control has none
+  (pass ``R_delta=0``); MATLAB ``Weights.ManipulatedVariablesRate`` ``w``
+  (default 0.1): ``R_delta = diag(w**2)``, so MATLAB's default is
+  ``R_delta=0.01``; do-mpc ``set_rterm(u=r)``: ``R_delta = diag(r)``.
+- ``terminal_weight``: python-control ``terminal_cost``; MATLAB ``setterminal``
+  weights; do-mpc ``mterm`` (on ``x_N``); OSQP's MPC example ``QN``.
+
+Forgetting ``R_delta=0`` when copying weights from a tool without a rate
+term gives another controller (max |du| 0.27 on OSQP's quadcopter);
+:func:`repr` and :meth:`MPC.settings` show every value in use.
+
 Relation to the paper: with ``N = 1``, ``Q = I``, ``R = eps I`` and
 ``R_delta = 0`` the input tends to the perfect control law as ``eps -> 0``;
 see :mod:`perfect_control.mpc.relations`.
@@ -532,8 +556,40 @@ class MPC:
         (no solver, warm start or remembered input is shared)."""
         return copy.deepcopy(self)
 
+    def settings(self) -> dict[str, Any]:
+        """Every setting in use, as plain data: horizon, weights (matrices as lists), bounds (``None`` for
+        an absent side), output constraints, formulation, solver. For records and result files."""
+        b = self.bounds
+
+        def side(v: np.ndarray) -> list:
+            return [None if not np.isfinite(e) else float(e) for e in v]
+
+        return {
+            "horizon": self.horizon,
+            **self.weights.describe(),
+            **{k: side(getattr(b, k)) for k in ("u_min", "u_max", "du_min", "du_max", "y_min", "y_max")},
+            "output_constraints": b.output_constraints,
+            "soft_weight": b.soft_weight,
+            "soft_stages": self.soft_stages,
+            "formulation": self.formulation,
+            "solver": self.solver_name,
+        }
+
     def __repr__(self) -> str:
+        w = self.weights
+        terminal = _weight_text(w.Q_N) if w.Q_N is not None else ("'lqr'" if w.P_N is not None else "Q")
         return (
-            f"MPC({self.plant!r}, horizon={self.horizon}, formulation={self.formulation!r}, "
+            f"MPC({self.plant!r}, horizon={self.horizon}, Q={_weight_text(w.Q)}, R={_weight_text(w.R)}, "
+            f"R_delta={_weight_text(w.R_delta)}, terminal_weight={terminal}, formulation={self.formulation!r}, "
             f"solver={self.solver_name!r})"
         )
+
+
+def _weight_text(W: np.ndarray) -> str:
+    """``"0.1 I"``, ``"diag[1, 2]"`` or ``"matrix (n x n)"``: a weight in a few characters."""
+    d = np.diag(W)
+    if np.count_nonzero(W - np.diag(d)) == 0:
+        if np.all(d == d[0]):
+            return "0" if d[0] == 0 else f"{d[0]:g} I"
+        return "diag[" + ", ".join(f"{v:g}" for v in d) + "]"
+    return f"matrix ({W.shape[0]}x{W.shape[1]})"
