@@ -23,6 +23,30 @@ The last issued input ``u(k-1)``
     :meth:`MPC.control` or :meth:`MPC.plan` to give it explicitly, e.g. when
     the applied input differed from the planned one (saturation elsewhere).
 
+Weights and horizon in other tools (the same controller needs these translations):
+
+- horizon ``N``: python-control ``create_mpc_iosystem`` takes ``timepts`` of
+  length T, and N = T - 2 reproduces it on its aircraft example (6 points,
+  N = 4, no terminal cost); MATLAB ``mpc``: ``PredictionHorizon = N + d - 1``
+  (its model holds the delay as states, so its first d - 1 outputs cannot be
+  moved) and ``ControlHorizon`` equal to it; do-mpc: ``n_horizon = N``.
+- ``Q`` on the outputs: python-control's ``quadratic_cost`` Q (on the states;
+  with ``C = I`` the same); MATLAB ``Weights.OutputVariables`` ``w`` gives
+  ``Q = diag(w**2)`` (MATLAB squares its weights, scale factors 1); do-mpc
+  ``lterm`` (on ``x_k``, ``k = 0 .. N-1``).
+- ``R`` on the inputs (default 0): python-control's R; MATLAB
+  ``Weights.ManipulatedVariables`` ``w``: ``R = diag(w**2)``; do-mpc ``lterm`` in ``u``.
+- ``R_delta`` on the input rate (default ``0.1 I``): python-control has none
+  (pass ``R_delta=0``); MATLAB ``Weights.ManipulatedVariablesRate`` ``w``
+  (default 0.1): ``R_delta = diag(w**2)``, so MATLAB's default is
+  ``R_delta=0.01``; do-mpc ``set_rterm(u=r)``: ``R_delta = diag(r)``.
+- ``terminal_weight``: python-control ``terminal_cost``; MATLAB ``setterminal``
+  weights; do-mpc ``mterm`` (on ``x_N``); OSQP's MPC example ``QN``.
+
+Forgetting ``R_delta=0`` when copying weights from a tool without a rate
+term gives another controller (max |du| 0.27 on OSQP's quadcopter);
+:func:`repr` and :meth:`MPC.settings` show every value in use.
+
 Relation to the paper: with ``N = 1``, ``Q = I``, ``R = eps I`` and
 ``R_delta = 0`` the input tends to the perfect control law as ``eps -> 0``;
 see :mod:`perfect_control.mpc.relations`.
@@ -68,6 +92,10 @@ DEFAULT_SOFT_WEIGHT = float("inf")
 #: problem stays well posed, at the price of at most a 1e-6 relative excess over the least violation.
 RELAX_RELATIVE = 1e-6
 RELAX_ABSOLUTE = 1e-9
+
+#: How prioritised soft bounds spend their QPs: ``"auto"`` solves the hard problem first and the two
+#: stages only when it is infeasible; ``"always"`` solves both stages at every step.
+SOFT_STAGES = ("auto", "always")
 
 
 @dataclass(frozen=True, eq=False)
@@ -138,8 +166,12 @@ class MPCPlan:
         w = self._weights
         e = self.y - self.y_ref
         du = np.diff(np.vstack([self.u_prev, self.u]), axis=0)
-        J = np.einsum("ij,jk,ik->", e, w.Q, e) + np.einsum("ij,jk,ik->", self.u, w.R, self.u)
+        J = np.einsum("ij,jk,ik->", e[:-1], w.Q, e[:-1]) + float(e[-1] @ w.terminal_output_weight @ e[-1])
+        J += np.einsum("ij,jk,ik->", self.u, w.R, self.u)
         J += np.einsum("ij,jk,ik->", du, w.R_delta, du)
+        dev = self._qp.terminal_deviation(self._theta, self._z)
+        if dev is not None:
+            J += float(dev @ w.P_N @ dev)
         if self._bounds.output_constraints == "soft" and np.isfinite(self._bounds.soft_weight):
             s = self.violation[:, self._bounds.bounded_outputs]
             J += self._bounds.soft_weight * float(np.sum(s + s * s))
@@ -201,7 +233,10 @@ class MPC:
         rate bounds), then the MPC cost with the output bounds widened by
         ``s*`` (times ``1 + 1e-6``, see :data:`RELAX_RELATIVE`). The hard
         solution is returned whenever the hard problem is feasible, with no
-        weight to tune. A finite ``rho`` instead solves one
+        weight to tune. With ``soft_stages="auto"`` (default) each step first
+        solves the hard problem and runs the two stages only when it is
+        infeasible, so a step with no bound in the way costs one QP
+        (:attr:`soft_counts` counts both kinds); ``"always"`` runs both stages. A finite ``rho`` instead solves one
         QP with the exact penalty ``rho (s + s^2)``, which returns the hard
         solution only when ``rho`` exceeds the largest multiplier of the
         output constraints and trades violation against cost otherwise. A
@@ -219,6 +254,15 @@ class MPC:
         Options passed to the solver (override the package's accurate defaults).
     verbose:
         Let the solver print.
+    terminal_weight:
+        ``None`` (default: ``Q`` at the last predicted step too), a weight on the
+        output error ``y(k+d+N-1) - y_ref(k+d+N-1)`` that replaces ``Q`` there
+        (MATLAB's terminal weight; OSQP's MPC example's ``QN`` when ``C = I``),
+        or ``"lqr"``: ``(x - x_s)' P (x - x_s)`` on the last predicted state,
+        ``P`` the DARE solution of :func:`~perfect_control.mpc.settings.lqr_terminal_weight`
+        (needs ``R > 0``) and ``x_s`` the steady state of the last previewed
+        reference. With ``"lqr"``, ``R_delta = 0`` and no active bound the first
+        move is the infinite-horizon LQR's at every ``N``.
 
     Raises
     ------
@@ -282,13 +326,20 @@ class MPC:
         solver: str = "osqp",
         solver_options: dict[str, Any] | None = None,
         verbose: bool = False,
+        terminal_weight=None,
+        soft_stages: str = "auto",
     ) -> None:
         from ..solvers import make_solver  # looked up at call time: CasADi and the solvers load lazily
 
         self.plant = plant = as_plant(plant)
         self.horizon = N = as_positive_int(horizon, "horizon")
+        if soft_stages not in SOFT_STAGES:
+            raise InvalidParameterError(f"soft_stages must be one of {SOFT_STAGES}, got {soft_stages!r}.")
+        self.soft_stages = soft_stages
+        #: Steps solved by one QP (hard problem feasible) and by two (least violation, then the cost).
+        self.soft_counts = {"one_qp": 0, "two_qp": 0}
         options = as_solver_options(solver_options)
-        self.weights = mpc_weights(plant, Q, R, R_delta)
+        self.weights = mpc_weights(plant, Q, R, R_delta, terminal_weight)
         self.bounds = mpc_bounds(
             plant,
             u_min=u_min,
@@ -349,6 +400,12 @@ class MPC:
             )
 
     # ------------------------------------------------------------ properties
+    @property
+    def preview(self) -> int:
+        """The length of reference preview the controller uses, N: :func:`~perfect_control.core.simulate.simulate`
+        hands it ``y_ref(k+d), ..., y_ref(k+d+N-1)``."""
+        return self.horizon
+
     @property
     def formulation(self) -> str:
         """``"condensed"`` or ``"sparse"``: the formulation in use."""
@@ -424,16 +481,21 @@ class MPC:
         theta = qp.theta(x, up, r, prev)
         first = None
         try:
-            if self.violation_qp is not None:  # prioritised soft bounds: least violation first
+            sol = self._hard_first(theta) if self.violation_qp is not None else None
+            if sol is not None:
+                pass  # the hard problem was feasible: its solution is the prioritised one
+            elif self.violation_qp is not None:  # prioritised soft bounds: least violation first
+                self.soft_counts["two_qp"] += 1
                 first = self.violation_solver.solve(*self.violation_qp.updates(theta))
                 s_star = np.maximum(self.violation_qp.slacks(first.z), 0.0)
                 q, lo, hi = qp.vectors(theta)  # new arrays, widened in place
                 qp.relaxed(
                     lo, hi, s_star * (1.0 + RELAX_RELATIVE) + (RELAX_ABSOLUTE + 10.0 * first.record.primal_residual)
                 )
+                sol = self.solver.solve(q=q, l=lo, u=hi)
             else:
                 q, lo, hi = qp.updates(theta)  # None for a vector that never changes: the solver keeps it
-            sol = self.solver.solve(q=q, l=lo, u=hi)
+                sol = self.solver.solve(q=q, l=lo, u=hi)
         except SolverError as exc:
             self._last_record = exc.record
             if not isinstance(exc, InfeasibleError):
@@ -466,6 +528,19 @@ class MPC:
         self.last_plan = plan
         return plan
 
+    def _hard_first(self, theta: np.ndarray):
+        """Prioritised soft bounds, ``soft_stages="auto"``: solve the hard QP (the second stage with no
+        widening); its solution when it is feasible (one QP), ``None`` when the solver refuses it."""
+        if self.soft_stages != "auto":
+            return None
+        try:
+            q, lo, hi = self.qp.updates(theta)
+            sol = self.solver.solve(q=q, l=lo, u=hi)
+        except SolverError:
+            return None  # infeasible (or the solver gave up on it): the least-violation stage decides
+        self.soft_counts["one_qp"] += 1
+        return sol
+
     def control(self, x, u_past=None, y_ref=None, *, u_prev=None) -> np.ndarray:
         """The input ``u(k)``: the first move of :meth:`plan` (receding horizon).
 
@@ -481,8 +556,40 @@ class MPC:
         (no solver, warm start or remembered input is shared)."""
         return copy.deepcopy(self)
 
+    def settings(self) -> dict[str, Any]:
+        """Every setting in use, as plain data: horizon, weights (matrices as lists), bounds (``None`` for
+        an absent side), output constraints, formulation, solver. For records and result files."""
+        b = self.bounds
+
+        def side(v: np.ndarray) -> list:
+            return [None if not np.isfinite(e) else float(e) for e in v]
+
+        return {
+            "horizon": self.horizon,
+            **self.weights.describe(),
+            **{k: side(getattr(b, k)) for k in ("u_min", "u_max", "du_min", "du_max", "y_min", "y_max")},
+            "output_constraints": b.output_constraints,
+            "soft_weight": b.soft_weight,
+            "soft_stages": self.soft_stages,
+            "formulation": self.formulation,
+            "solver": self.solver_name,
+        }
+
     def __repr__(self) -> str:
+        w = self.weights
+        terminal = _weight_text(w.Q_N) if w.Q_N is not None else ("'lqr'" if w.P_N is not None else "Q")
         return (
-            f"MPC({self.plant!r}, horizon={self.horizon}, formulation={self.formulation!r}, "
+            f"MPC({self.plant!r}, horizon={self.horizon}, Q={_weight_text(w.Q)}, R={_weight_text(w.R)}, "
+            f"R_delta={_weight_text(w.R_delta)}, terminal_weight={terminal}, formulation={self.formulation!r}, "
             f"solver={self.solver_name!r})"
         )
+
+
+def _weight_text(W: np.ndarray) -> str:
+    """``"0.1 I"``, ``"diag[1, 2]"`` or ``"matrix (n x n)"``: a weight in a few characters."""
+    d = np.diag(W)
+    if np.count_nonzero(W - np.diag(d)) == 0:
+        if np.all(d == d[0]):
+            return "0" if d[0] == 0 else f"{d[0]:g} I"
+        return "diag[" + ", ".join(f"{v:g}" for v in d) + "]"
+    return f"matrix ({W.shape[0]}x{W.shape[1]})"
