@@ -44,7 +44,7 @@ Weights and horizon in other tools (the same controller needs these translations
   weights; do-mpc ``mterm`` (on ``x_N``); OSQP's MPC example ``QN``.
 
 Forgetting ``R_delta=0`` when copying weights from a tool without a rate
-term gives another controller (max |du| 0.27 on OSQP's quadcopter);
+term gives another controller (a rate penalty the other tool does not have);
 :func:`repr` and :meth:`MPC.settings` show every value in use.
 
 Relation to the paper: with ``N = 1``, ``Q = I``, ``R = eps I`` and
