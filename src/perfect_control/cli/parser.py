@@ -13,7 +13,7 @@ import argparse
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from . import commands
+from . import commands, study
 from .inputs import PROG, SPEC_HELP, UsageError, controller_list, parse_controller_spec, positive_int
 
 __all__ = ["build_parser", "COMMANDS"]
@@ -205,6 +205,20 @@ COMMANDS: dict[str, _Command] = {
         "and a summary table (summary.txt, summary.csv).",
         ("reproduce-paper --out paper-figures", "reproduce-paper --out paper-figures --steps 12 --level 0.5"),
         _reproduce_paper_options,
+    ),
+    "study": _Command(
+        study.cmd_study,
+        "comparison studies: run a STUDY.toml (resumable, local processes or Dask), summarize, plot",
+        "Plant families x controllers x scenarios x seeds from a TOML file, one row of metrics per cell, "
+        "written as part files as cells finish; a rerun skips the cells already done.",
+        (
+            "study run comparisons/studies/rank-deficient.toml --out results/",
+            "study run comparisons/studies/rank-deficient.toml --out results/ --workers 2",
+            "study run comparisons/studies/rank-deficient.toml --out results/ --scheduler tcp://host:8786",
+            "study summarize results/",
+            "study plot results/ --out docs/",
+        ),
+        study.add_study_options,
     ),
 }
 

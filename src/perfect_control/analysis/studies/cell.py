@@ -369,6 +369,8 @@ def _agreement_columns(a, report, records) -> dict[str, Any]:
         "max_du_range": a.max_du_range,
         "max_dy": a.max_dy,
         "cost_difference": a.cost_difference,
+        "max_u_law": a.max_u_law,
+        "max_r": a.max_r,
         "solver_status": a.status,
         "iterations": float(a.iterations) if a.iterations is not None else np.nan,
         "error_estimate": float(max(estimates)) if estimates else np.nan,

@@ -122,7 +122,8 @@ class StudyError(InvalidParameterError):
     def __init__(self, where: str, message: str, source: str | None = None) -> None:
         self.where, self.source = where, source
         prefix = f"{source}: " if source else ""
-        super().__init__(f"{prefix}field {where!r}: {message}")
+        field_name = "" if where.startswith("<") else f"field {where!r}: "
+        super().__init__(f"{prefix}{field_name}{message}")
 
 
 def canonical_json(value: Any) -> str:

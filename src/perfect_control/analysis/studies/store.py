@@ -48,7 +48,7 @@ COLUMNS: dict[str, str] = {
     "failed_step": "float",
     # agreement with the law (analysis.agreement)
     "max_du": "float", "max_du_kernel": "float", "max_du_range": "float", "max_dy": "float",
-    "cost_difference": "float",
+    "cost_difference": "float", "max_u_law": "float", "max_r": "float",
     # the closed loop
     "cost": "float", "cost_law": "float", "energy": "float", "peak_u": "float", "bound_violation": "float",
     "spectral_radius": "float", "spectral_radius_true": "float", "settling_step": "float",
