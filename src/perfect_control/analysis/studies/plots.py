@@ -39,6 +39,11 @@ FLOOR = 1e-17
 RHO_CLIP = 3.0
 
 
+def _version(text: str) -> tuple[int, int]:
+    major, minor = (text.split(".") + ["0"])[:2]
+    return int(major), int("".join(ch for ch in minor if ch.isdigit()) or 0)
+
+
 def _axes(ax, figsize=(7.0, 4.2)):
     if ax is not None:
         return ax.figure, ax
@@ -70,7 +75,10 @@ def plot_agreement_distribution(frame, ax=None):
     data_range = [np.maximum(rows.loc[rows["controller"] == lab, "max_du_range"].to_numpy(float), FLOOR)
                   for lab in labels]
     pos = np.arange(len(labels))
-    style = {"vert": False, "widths": 0.32, "showfliers": True, "flierprops": {"markersize": 2, "alpha": 0.4}}
+    import matplotlib
+
+    horizontal = {"orientation": "horizontal"} if _version(matplotlib.__version__) >= (3, 10) else {"vert": False}
+    style = {**horizontal, "widths": 0.32, "showfliers": True, "flierprops": {"markersize": 2, "alpha": 0.4}}
     b1 = ax.boxplot(data_total, positions=pos + 0.18, patch_artist=True, **style)
     b2 = ax.boxplot(data_range, positions=pos - 0.18, patch_artist=True, **style)
     for patch in b1["boxes"]:
