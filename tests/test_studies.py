@@ -411,3 +411,14 @@ def test_bad_input_at_the_command_line_is_one_line_and_exit_code_2(argv, tmp_pat
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "Traceback" not in err
+
+
+@pytest.mark.slow
+def test_a_thousand_cells_on_three_engines_with_a_dask_worker_killed(tmp_path):
+    """Opt-in (-m slow): the throughput script on the first 1,000 cells of the 10,080-cell study."""
+    script = Path(__file__).resolve().parent.parent / "benchmarks" / "study_throughput.py"
+    done = subprocess.run([sys.executable, str(script), "--limit", "1000", "--out", str(tmp_path),
+                           "--kill-dask-worker"], capture_output=True, text=True, timeout=1800)
+    assert done.returncode == 0, done.stderr
+    assert done.stderr.count("rows identical to the serial run") == 2
+    assert "| Dask LocalCluster, 2 workers |" in done.stdout

@@ -115,8 +115,7 @@ def plot_spectral_radius(frame, ax=None):
         ax.hist(values, bins=bins, histtype="step", lw=1.4,
                 label=f"mismatch {eps:g}: {len(group)} cells, {unstable:.0%} unstable")
     ax.axvline(1.0, color="k", ls="--", lw=0.8)
-    ax.set_xlabel(f"spectral radius of the closed loop under the law (model's law, true plant; above {top:g} "
-                  "in the last bin)")
+    ax.set_xlabel(f"spectral radius under the law (the model's law on the true plant; > {top:g}: last bin)")
     ax.set_ylabel("cells")
     ax.set_title("Stability of the law over the plant family")
     ax.legend(fontsize="small")

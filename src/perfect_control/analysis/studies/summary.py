@@ -8,7 +8,8 @@ rows (printed with :mod:`perfect_control.tables`), and the pass/fail checks:
     per controller, the share of cells that raised is at most this;
 ``agree_share`` (default 1)
     per one-step QP controller, the share of cells that agree with the law is at
-    least this. A cell agrees when the part of ``du`` in ``range(CB^T)`` (the part
+    least this. A cell agrees when its controller answered every step (no solver
+    refusal) and the part of ``du`` in ``range(CB^T)`` (the part
     that costs; a ``du`` in ``ker(CB)`` is another minimiser) is at most
     ``du_atol + du_rtol max ||u_law||`` over its steps (defaults ``1e-7`` and ``0``:
     the verdicts' own thresholds; a family with unstable loops, whose inputs grow
@@ -36,8 +37,10 @@ DEFAULT_TOLERANCES = {"error_share": 0.0, "agree_share": 1.0, "du_atol": 1e-7, "
 
 
 def _agreeing(rows, tol) -> np.ndarray:
+    """Cells that answered every step (not rejected or failed) with ``du_range`` within the tolerance."""
     limit = tol["du_atol"] + tol["du_rtol"] * np.asarray(rows["max_u_law"], float)
-    return np.asarray(rows["max_du_range"], float) <= limit
+    answered = ~np.asarray(rows["verdict"].isin(("rejected", "failed")))
+    return answered & (np.asarray(rows["max_du_range"], float) <= limit)
 
 
 @dataclass(frozen=True)
