@@ -414,8 +414,10 @@ def test_bad_input_at_the_command_line_is_one_line_and_exit_code_2(argv, tmp_pat
 
 
 @pytest.mark.slow
-def test_a_thousand_cells_on_three_engines_with_a_dask_worker_killed(tmp_path):
+def test_a_thousand_cells_on_three_engines_with_a_dask_worker_killed(tmp_path, request):
     """Opt-in (-m slow): the throughput script on the first 1,000 cells of the 10,080-cell study."""
+    if "slow" not in (request.config.getoption("markexpr") or ""):
+        pytest.skip("a long study: opt in with -m slow")
     script = Path(__file__).resolve().parent.parent / "benchmarks" / "study_throughput.py"
     done = subprocess.run([sys.executable, str(script), "--limit", "1000", "--out", str(tmp_path),
                            "--kill-dask-worker"], capture_output=True, text=True, timeout=1800)
