@@ -279,7 +279,7 @@ def cmd_compare(args) -> int:
     plot_agreement = check_suffix(args.plot_agreement, FIGURE_FORMATS, "--plot-agreement")
     spec_plant = _load(args)
     plant = spec_plant.plant
-    x0, y_ref, all_bounds = run_setup(args, spec_plant)
+    x0, y_ref, all_bounds = run_setup(args, spec_plant, runs=len(specs) + 1)
     controllers, expectations = {}, {}
     for spec in specs:
         bounds, _ = bounds_for(spec, all_bounds)

@@ -217,9 +217,15 @@ def prepare_parent(path: Path) -> Path:
     return path
 
 
-def run_setup(args, spec_plant):
-    """x0, y_ref and the bounds (file values overridden by options) for a run."""
+def run_setup(args, spec_plant, runs: int = 1):
+    """x0, y_ref and the bounds (file values overridden by options) for ``runs`` runs of ``--steps`` steps.
+
+    Runs too long for the machine's memory are refused here, before any controller is built.
+    """
+    from ..core.simulate import check_run_size
+
     plant = spec_plant.plant
+    check_run_size(plant, args.steps, runs=runs)
     x0 = sized(numbers(args.x0, "--x0"), "--x0", plant.n, "n", broadcast=False)
     y_ref = sized(numbers(args.y_ref, "--y-ref"), "--y-ref", plant.ny, "ny")
     bounds = dict(spec_plant.bounds)

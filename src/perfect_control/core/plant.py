@@ -18,6 +18,7 @@ import numpy as np
 
 from .._validation import as_history, as_matrix, as_positive_int, as_vector, read_only
 from ..errors import DimensionError, InvalidParameterError, InvalidTypeError
+from ._budget import augmented_bytes, plant_bytes, require_memory
 
 __all__ = ["Plant", "as_plant"]
 
@@ -63,6 +64,12 @@ class Plant:
             )
         self.A, self.B, self.C = A, B, C
         self.delay = as_positive_int(delay, "delay")
+        nu, ny, d = B.shape[1], C.shape[0], self.delay
+        require_memory(
+            plant_bytes(n, nu, ny, d),
+            f"delay d = {d} (an augmented state of dimension n + (d-1) nu = {n + (d - 1) * nu})",
+            "Use a smaller delay: the plant's free response and its law are sized by it.",
+        )
         self.name = str(name)
         self.description = str(description)
 
@@ -227,6 +234,11 @@ class Plant:
         if d == 1:
             return Plant(self.A, self.B, self.C, 1, name=self.name, description=self.description)
         nz = n + (d - 1) * nu
+        require_memory(
+            augmented_bytes(n, nu, d),
+            f"the augmented realisation of delay d = {d} (dense matrices of dimension n + (d-1) nu = {nz})",
+            "Its closed loop and poles need a smaller delay; simulation and the law do not use it.",
+        )
         Az = np.zeros((nz, nz))
         Az[:n, :n] = self.A
         Az[:n, n + (d - 2) * nu :] = self.B

@@ -28,6 +28,7 @@ import numpy as np
 
 from .._validation import as_positive_int, as_real_array, as_vector
 from ..errors import DimensionError, InvalidTypeError, NonFiniteError
+from ._budget import require_memory, trajectory_bytes
 from ._step_inputs import is_exact_finite
 from .plant import Plant, as_plant
 
@@ -39,6 +40,7 @@ __all__ = [
     "simulate",
     "BatchTrajectory",
     "simulate_batch",
+    "check_run_size",
 ]
 
 
@@ -173,6 +175,24 @@ def _disturbance_function(disturbance, plant: Plant, steps: int) -> Callable[[in
     return lambda k: arr[k]
 
 
+def check_run_size(plant: Plant, steps: int, batch: int = 1, runs: int = 1) -> None:
+    """Refuse a run whose trajectories (``runs`` of them, each of ``batch`` initial states) would not fit in memory.
+
+    Raises
+    ------
+    InvalidParameterError
+        The estimate (``(steps + 1) (n + 2 nu + ny)`` floats per run) is over the memory limit.
+    """
+    n, nu, ny = plant.n, plant.nu, plant.ny
+
+    def what() -> str:
+        many = f", {batch} initial states" if batch > 1 else (f", {runs} runs" if runs > 1 else "")
+        return f"steps = {steps} ({steps + 1} rows of n + nu + ny = {n + nu + ny} numbers{many})"
+
+    nbytes = runs * trajectory_bytes(n, nu, ny, steps, plant.delay, batch)
+    require_memory(nbytes, what, "Simulate fewer steps, or split the run into shorter ones.")
+
+
 def simulate(
     plant: Plant,
     controller: Any,
@@ -228,6 +248,7 @@ def _closed_loop(
     """
     steps = as_positive_int(steps, "steps")
     d, n, nu = plant.delay, plant.n, plant.nu
+    check_run_size(plant, steps)
     x = plant.check_state(x0)
     history = np.array(plant.check_history(u_history, "u_history"))
     reference = _reference_function(y_ref, plant, steps)
@@ -322,6 +343,7 @@ def simulate_batch(plant: Plant, law: Any, x0s, steps: int, y_ref=None, u_histor
     X0 = as_real_array(x0s, "x0s")
     if X0.ndim != 2 or X0.shape[1] != n or X0.shape[0] == 0:
         raise DimensionError(f"x0s must have shape (batch, n) = (batch >= 1, {n}), got {X0.shape}.")
+    check_run_size(plant, steps, batch=X0.shape[0])
     if not np.isfinite(X0).all():
         raise NonFiniteError("x0s must be finite; it holds NaN or inf.")
     batch = X0.shape[0]

@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from .._validation import as_positive_int, as_preview, as_solver_options
+from ..core._budget import mpc_bytes, require_memory
 from ..core.inverses import numerical_rank
 from ..core.plant import Plant, as_plant
 from ..errors import InfeasibleError, InvalidParameterError, SolverError
@@ -286,6 +287,13 @@ class MPC:
             y_max=y_max,
             output_constraints=output_constraints,
             soft_weight=soft_weight,
+        )
+        two_stage = self.bounds.output_constraints == "soft" and self.bounds.bounded_outputs.size
+        require_memory(
+            mpc_bytes(plant.n, plant.nu, plant.ny, plant.delay, N, 2 if two_stage else 1),
+            f"horizon N = {N} (QPs of N nu = {N * plant.nu} inputs, N n = {N * plant.n} states, "
+            f"a dense Hessian of (N nu)^2 = {(N * plant.nu) ** 2} entries)",
+            "Use a shorter horizon.",
         )
         self._prediction: PredictionModel | None = None
         self._check_unique_minimiser()

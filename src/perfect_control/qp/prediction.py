@@ -27,6 +27,7 @@ import casadi as ca
 import numpy as np
 
 from .._validation import as_positive_int, as_real_array
+from ..core._budget import prediction_bytes, require_memory
 from ..core.plant import Plant, as_plant
 from ..errors import DimensionError, NonFiniteError
 
@@ -52,6 +53,12 @@ class PredictionModel:
     def __init__(self, plant: Plant, horizon: int = 1) -> None:
         self.plant = as_plant(plant)
         self.horizon = as_positive_int(horizon, "horizon")
+        p, N = self.plant, self.horizon
+        require_memory(
+            prediction_bytes(p.n, p.nu, p.ny, p.delay, N),
+            f"horizon N = {N} (a prediction of N ny = {N * p.ny} outputs over N nu = {N * p.nu} inputs)",
+            "Use a shorter horizon.",
+        )
         self.function = self._build_function()
 
     def _build_function(self) -> ca.Function:
