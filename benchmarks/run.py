@@ -53,6 +53,7 @@ from harness import Case, CaseResult, Row, Setup, Target
 
 import perfect_control as pc
 from perfect_control.core.random_plants import random_plant
+from perfect_control.io.atomic import atomic_write
 from perfect_control.mpc.controller import MPC
 from perfect_control.qp.one_step import OneStepQP
 from perfect_control.qp.one_step_problem import build_one_step_qp as build_qp
@@ -801,7 +802,8 @@ def main(argv: list[str] | None = None) -> int:
         info, results, quick=args.quick, intro=INTRO, findings=found, tolerances=tolerances, kept=kept_section(args.out)
     )
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(text, encoding="utf-8")
+    with atomic_write(args.out) as fh:  # an interrupted run leaves the last report
+        fh.write(text)
     log(f"wrote {args.out}")
 
     bad = [

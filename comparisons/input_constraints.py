@@ -50,6 +50,7 @@ import numpy as np
 from perfect_control import PerfectControl, Plant, SolverError, Trajectory, paper_example, simulate
 from perfect_control.analysis.verdicts import Check, check_table, exit_code
 from perfect_control.core.random_plants import random_plant
+from perfect_control.io.atomic import atomic_write
 from perfect_control.mpc.controller import MPC
 from perfect_control.mpc.relations import closed_loop_cost
 from perfect_control.plotting import save_figure
@@ -301,7 +302,8 @@ def main(argv: list[str] | None = None) -> int:
     write_csv(out / "input_constraints.csv", csv_heads, csv_rows)
     md = ["# Input bounds: clipped law, bounded one-step QP, constrained MPC", "", markdown_table(RUN_HEADS, body), ""]
     md += ["## Checks", "", markdown_table(*checks_table), ""]
-    (out / "input_constraints.md").write_text("\n".join(md), encoding="utf-8")
+    with atomic_write(out / "input_constraints.md") as fh:
+        fh.write("\n".join(md))
     save_figure(plot(all_runs), out / "input_constraints.png")
     print(f"\nwrote {out}/input_constraints.csv, input_constraints.md, input_constraints.png")
     return exit_code(checks)

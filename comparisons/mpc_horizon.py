@@ -38,6 +38,7 @@ import numpy as np
 from perfect_control import Plant, paper_example
 from perfect_control.analysis.verdicts import Check, check_table, exit_code
 from perfect_control.core.random_plants import random_plant
+from perfect_control.io.atomic import atomic_write
 from perfect_control.mpc.relations import HorizonStudy, compare_horizons
 from perfect_control.plotting import save_figure
 from perfect_control.tables import format_table, markdown_table, write_csv
@@ -214,7 +215,8 @@ def main(argv: list[str] | None = None) -> int:
     fields = ("label", "horizon", "cost", "output_cost", "energy", "max_abs_u", "settling_step", "seconds_per_step")
     csv_rows = [[s.plant_name, *(getattr(r, f) for f in fields)] for s in studies for r in s.rows]
     write_csv(out / "mpc_horizon.csv", csv_heads, csv_rows)
-    (out / "mpc_horizon.md").write_text("\n".join(md), encoding="utf-8")
+    with atomic_write(out / "mpc_horizon.md") as fh:
+        fh.write("\n".join(md))
     save_figure(plot(studies), out / "mpc_horizon.png")
     print(f"\nwrote {out}/mpc_horizon.csv, mpc_horizon.md, mpc_horizon.png")
     return exit_code(checks)

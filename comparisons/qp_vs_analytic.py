@@ -58,6 +58,7 @@ from perfect_control.analysis.agreement import (
 )
 from perfect_control.core.random_plants import random_plant, theorem_plant
 from perfect_control.errors import SolverError
+from perfect_control.io.atomic import atomic_write
 from perfect_control.plotting import save_figure
 from perfect_control.qp.one_step import OneStepQP
 from perfect_control.qp.one_step_problem import DEFAULT_TIKHONOV_EPS
@@ -734,7 +735,8 @@ def main(argv: list[str] | None = None) -> int:
     md += ["## Per solver and formulation", "", markdown_table(heads, pbody), ""]
     md += ["## Tikhonov curve (paper-c)", "", markdown_table(theads, tbody), ""]
     md += [f"Largest eps where solver accuracy takes over: {takeover}", ""]
-    (out / "qp_vs_analytic.md").write_text("\n".join(md), encoding="utf-8")
+    with atomic_write(out / "qp_vs_analytic.md") as fh:
+        fh.write("\n".join(md))
     print(f"\nwrote {out}/qp_vs_analytic.csv, qp_vs_analytic.md, tikhonov_curve.csv, tikhonov_curve.png")
 
     if counts["FAIL"]:

@@ -22,6 +22,7 @@ import numpy as np
 
 from .core.simulate import Trajectory
 from .errors import DimensionError, InvalidParameterError
+from .io.atomic import atomic_write
 
 __all__ = ["plot_trajectory", "plot_comparison", "plot_agreement", "save_figure", "FIGURE_FORMATS"]
 
@@ -57,7 +58,8 @@ def save_figure(fig, path, dpi: int = 110):
         raise InvalidParameterError(
             f"cannot write a figure to {str(path)!r}: the file name must end in {', '.join(FIGURE_FORMATS)}."
         )
-    fig.savefig(path, dpi=dpi)
+    with atomic_write(path, "wb") as fh:  # whole or not at all
+        fig.savefig(fh, format=path.suffix.lower()[1:], dpi=dpi)
     if "matplotlib.pyplot" in sys.modules:
         sys.modules["matplotlib.pyplot"].close(fig)
     return path

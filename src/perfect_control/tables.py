@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from .errors import DimensionError, InvalidParameterError
+from .io.atomic import atomic_write
 
 __all__ = ["format_table", "markdown_table", "write_csv", "csv_value", "format_number", "format_seconds"]
 
@@ -105,7 +106,7 @@ def write_csv(path, headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> Pa
     _check(headers, rows, None)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("w", newline="", encoding="utf-8") as fh:
+    with atomic_write(path, newline="") as fh:  # whole or not at all
         writer = csv.writer(fh)
         writer.writerow(headers)
         writer.writerows([csv_value(v) for v in row] for row in rows)

@@ -19,6 +19,7 @@ import numpy as np
 from ..core.examples import PAPER_EXAMPLES, paper_example
 from ..core.law import PerfectControl
 from ..core.simulate import Trajectory, simulate
+from ..io.atomic import atomic_write
 from ..tables import format_table, write_csv
 
 __all__ = [
@@ -180,7 +181,8 @@ def write_paper_outputs(
             if progress is not None:
                 progress()
     summary = out / "summary.txt"
-    summary.write_text(format_summary(runs) + "\n")
+    with atomic_write(summary) as fh:
+        fh.write(format_summary(runs) + "\n")
     columns = SUMMARY_CSV_COLUMNS
     csv = write_csv(out / "summary.csv", ["example", *columns[1:]], [[getattr(r, c) for c in columns] for r in runs])
     return written + [summary, csv]

@@ -235,13 +235,16 @@ def cmd_simulate(args) -> int:
     controller = make_controller(spec, plant, bounds, args)
     progress = Progress(args.steps, f"simulate {spec.text}", enabled=True if args.progress else None)
     counted = _Counted(controller, progress)
+    failure = None
     try:
         traj = simulate(plant, counted, x0, args.steps, y_ref=y_ref)
     except SolverError as exc:
+        failure = exc
+    finally:  # the bar's line ends before any message, Ctrl-C's included
         progress.close()
-        print(f"{PROG}: solver failure at step {counted.calls} of {spec.text}: {exc}", file=sys.stderr)
+    if failure is not None:
+        print(f"{PROG}: solver failure at step {counted.calls} of {spec.text}: {failure}", file=sys.stderr)
         return EXIT_FOUND
-    progress.close()
     d = plant.delay
     err = abs(traj.output_error[d:]).max() if traj.steps >= d else float("nan")
     print(
@@ -294,11 +297,15 @@ def cmd_compare(args) -> int:
     # in closed-loop mode, is asked again at every other controller's states
     calls = args.steps * (others + has_law * (1 + (others if args.mode == "closed-loop" else 0)))
     progress = Progress(calls, "compare", enabled=True if args.progress else None)
-    wrapped = {name: _Counted(c, progress) for name, c in controllers.items()} if progress.enabled else controllers
-    report = compare_runs(
-        plant, wrapped, x0, args.steps, y_ref=y_ref, mode=args.mode, reference="law" if has_law else None
-    )
-    progress.close()
+    wrapped = controllers
+    if progress.enabled:
+        wrapped = {name: _Counted(c, progress) for name, c in controllers.items()}
+    try:
+        report = compare_runs(
+            plant, wrapped, x0, args.steps, y_ref=y_ref, mode=args.mode, reference="law" if has_law else None
+        )
+    finally:
+        progress.close()
     print(report)
     print()
     results = {row.controller: expectations[row.controller].judge(row) for row in report}
@@ -336,11 +343,14 @@ def _write_report(report, path: Path, results: dict[str, str], expectations) -> 
     import json
     from dataclasses import asdict
 
+    from ..io.atomic import atomic_write
+
     suffix = path.suffix.lower()
     if suffix == ".csv":
         report.to_csv(path)
-    elif suffix == ".md":
-        path.write_text(report.to_markdown(), encoding="utf-8")
+        return
+    if suffix == ".md":
+        text = report.to_markdown()
     else:
         rows = [
             {**asdict(r), "expected": expectations[r.controller].label, "result": results[r.controller]} for r in report
@@ -354,7 +364,9 @@ def _write_report(report, path: Path, results: dict[str, str], expectations) -> 
             "sigma_r": report.sigma_r,
             "rows": rows,
         }
-        path.write_text(json.dumps(doc, indent=2, default=float) + "\n", encoding="utf-8")
+        text = json.dumps(doc, indent=2, default=float) + "\n"
+    with atomic_write(path) as fh:
+        fh.write(text)
 
 
 def _compare_figure(plant, specs: list[ControllerSpec], all_bounds, x0, y_ref, args, path: Path) -> None:

@@ -14,7 +14,8 @@ JSON plant file (:mod:`perfect_control.io.plant_files`).
 
 Exit codes: 0 success, 1 a disagreement or solver failure found, 2 bad input
 (a bad plant file, option or output path: one line on stderr, no traceback
-unless ``--debug``).
+unless ``--debug``), 130 interrupted (Ctrl-C: one line; every output file is
+written whole or not at all, so a file being written keeps its old content).
 
 The console script is split in four modules, each depending only on those after it:
 
@@ -38,7 +39,10 @@ from .commands import EXIT_BAD_INPUT, EXIT_FOUND, Progress
 from .inputs import PROG, ControllerSpec, UsageError, parse_controller_spec
 from .parser import build_parser
 
-__all__ = ["main", "build_parser", "ControllerSpec", "parse_controller_spec", "Progress"]
+__all__ = ["main", "build_parser", "ControllerSpec", "parse_controller_spec", "Progress", "EXIT_INTERRUPTED"]
+
+#: The exit code after Ctrl-C: 128 + SIGINT, as shells report a process ended by it.
+EXIT_INTERRUPTED = 130
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -56,6 +60,11 @@ def main(argv: list[str] | None = None) -> int:
         line, code = _failure(exc)
         print(line, file=sys.stderr)
         return code
+    except KeyboardInterrupt:
+        if debug:
+            traceback.print_exc()
+        print(f"{PROG}: interrupted; no file was left half-written", file=sys.stderr)
+        return EXIT_INTERRUPTED
 
 
 def _failure(exc: Exception) -> tuple[str, int]:

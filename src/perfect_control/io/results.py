@@ -28,6 +28,7 @@ import numpy as np
 
 from ..core.simulate import Trajectory, trajectory_columns, trajectory_table
 from ..errors import InvalidParameterError
+from .atomic import atomic_write
 
 __all__ = [
     "TRAJECTORY_FORMATS",
@@ -60,8 +61,8 @@ def write_trajectory(traj: Trajectory, path: str | Path, metadata: Mapping[str, 
     path = Path(path)
     suffix = _suffix(path)
     columns, table = trajectory_table(traj)
-    if suffix == ".csv":
-        with path.open("w", newline="", encoding="utf-8") as fh:
+    if suffix == ".csv":  # written whole or not at all: an interrupted write leaves the old file
+        with atomic_write(path, newline="") as fh:
             writer = csv.writer(fh)
             writer.writerow(columns)
             for row in table:
@@ -75,7 +76,9 @@ def write_trajectory(traj: Trajectory, path: str | Path, metadata: Mapping[str, 
         "columns": columns,
         "rows": [[int(row[0])] + [None if math.isnan(v) else float(v) for v in row[1:]] for row in table],
     }
-    path.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
+    text = json.dumps(doc, indent=1) + "\n"
+    with atomic_write(path) as fh:
+        fh.write(text)
     return path
 
 
