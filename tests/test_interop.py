@@ -174,3 +174,51 @@ def test_json_keeps_delay_history_and_metadata(run, tmp_path):
 def test_unknown_output_suffix_is_refused(run, tmp_path):
     with pytest.raises(InvalidParameterError, match=r"\.csv or \.json"):
         write_trajectory(run, tmp_path / "run.xlsx")
+
+
+_HEADER = "k,x1,u1,y1,y_ref1\n"
+# (case, file name, contents, words of the problem): each was a ValueError, IndexError or KeyError before
+BAD_TRAJECTORIES = [
+    ("garbage CSV", "g.csv", "hello,world\nfoo,bar\n", "the header must be the columns k, x1.., u1"),
+    ("empty CSV", "e.csv", "", "the file is empty"),
+    ("header only", "h.csv", _HEADER, "no rows"),
+    ("short row", "s.csv", _HEADER + "0,1,2\n", "row 0 has 3 cells, the header 5 columns"),
+    ("text cell", "t.csv", _HEADER + "0,1,x,1,0\n", "row 0 (k = 0), column 'u1' holds 'x', not a number"),
+    ("not text", "b.csv", b"\xff\xfe\x00k,x1", "not CSV text"),
+    ("JSON without rows", "r.json", {"format": "perfect-control trajectory 1"}, "the key 'columns' is missing"),
+    ("JSON rows not a list", "r2.json", "rows", "the key 'rows' is missing or not a list"),
+    ("malformed JSON", "m.json", '{"format": ', "malformed JSON"),
+    ("deep JSON", "d.json", "[" * 100_000 + "]" * 100_000, "malformed JSON (RecursionError"),
+    ("JSON list", "l.json", [1, 2], "not a perfect-control trajectory file"),
+    ("JSON delay 0", "z.json", "delay", "delay must be an integer >= 1"),
+    ("JSON history", "u.json", "u_history", "u_history must have shape (2, 4)"),
+]
+
+
+@pytest.mark.parametrize("case,name,contents,words", BAD_TRAJECTORIES, ids=[c[0] for c in BAD_TRAJECTORIES])
+def test_files_that_are_not_trajectories_get_one_clear_error(run, tmp_path, case, name, contents, words):
+    path = tmp_path / name
+    if contents in ("rows", "delay", "u_history"):  # a good file with one key spoilt
+        doc = json.loads(write_trajectory(run, tmp_path / "good.json").read_text())
+        doc[contents] = {"rows": {"a": 1}, "delay": 0, "u_history": [[1.0]]}[contents]
+        contents = doc
+    if isinstance(contents, (dict, list)):
+        contents = json.dumps(contents)
+    path.write_bytes(contents if isinstance(contents, bytes) else contents.encode())
+    with pytest.raises(InvalidParameterError) as info:
+        read_trajectory(path, delay=3)
+    message = str(info.value)
+    assert message.startswith(f"{path}: ") and words in message and "\n" not in message, message
+
+
+def test_write_trajectory_refuses_what_it_cannot_write_before_touching_the_file(run, tmp_path):
+    path = tmp_path / "run.json"
+    path.write_text("old")
+    for bad in ({"x": object()}, {"x": {1, 2}}, {3: "three"}, ["plant", "paper-c"], "paper-c"):
+        with pytest.raises(InvalidTypeError, match="metadata"):
+            write_trajectory(run, path, metadata=bad)
+    with pytest.raises(InvalidTypeError, match="traj must be a Trajectory"):
+        write_trajectory(None, path)
+    assert path.read_text() == "old"
+    write_trajectory(run, path, metadata={"n": np.int64(2), "x0": np.array([1.0, 2.0])})  # numpy data is JSON data
+    assert read_trajectory(path)[1] == {"n": 2, "x0": [1.0, 2.0]}

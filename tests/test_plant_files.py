@@ -112,6 +112,14 @@ BAD_FILES = [
     ("malformed TOML", "p.toml", "delay = 1\nA = [[1, 0], [0, 1]\nB = 1\n", None, "malformed TOML"),
     ("not an object", "p.json", "[1, 2]", None, "JSON object"),
     ("wrong suffix", "p.yaml", "A: 1", None, "use .toml or .json"),
+    # deeper than the JSON parser's recursion: RecursionError before; nesting deeper than a matrix
+    ("deeply nested JSON", "p.json", '{"delay": 1, "A": ' + "[" * 100_000 + "]" * 100_000 + "}", None, "nested"),
+    ("deeply nested TOML", "p.toml", "delay = 1\nA = " + "[" * 100_000 + "]" * 100_000 + "\n", None, "nested"),
+    ("nested entry", "p.json", {**BASE, "A": [[[[1.0]]], [0.0, 1.0]]}, "A", "A[0][0] is a nested list"),
+    ("lower bound +inf", "p.json", {**BASE, "u_min": float("inf")}, "u_min", "+inf, which no value can satisfy"),
+    ("upper bound -inf", "p.json", {**BASE, "y_max": [-float("inf")]}, "y_max", "-inf, which no value can satisfy"),
+    ("rate bound +inf", "p.toml", "delay = 1\nA = [[1.0]]\nB = [[1.0]]\nC = [[1.0]]\ndu_min = inf\n", "du_min", "+inf"),
+    ("delay too large", "p.json", {**BASE, "delay": 10**9}, "delay", "more than the limit"),
 ]
 
 

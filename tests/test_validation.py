@@ -16,13 +16,15 @@ from perfect_control import (
     MPC,
     OneStepQP,
     PerfectControl,
+    Plant,
     PredictionModel,
     make_solver,
     paper_example,
     simulate,
     simulate_batch,
+    write_trajectory,
 )
-from perfect_control._validation import as_bounds, as_preview, as_solver_options, as_weight
+from perfect_control._validation import as_bounds, as_preview, as_sample_time, as_solver_options, as_weight
 from perfect_control.analysis.agreement import compare_runs
 from perfect_control.core.plant import as_plant
 from perfect_control.errors import (
@@ -58,6 +60,16 @@ def solver(options):
 def as_kwargs(make):
     """A row's callable taking one dict of keyword arguments."""
     return lambda kwargs: make(**kwargs)
+
+
+def from_dlti(dt):
+    from scipy import signal
+
+    return Plant.from_statespace(signal.dlti(np.eye(2), np.eye(2), np.eye(2), np.zeros((2, 2)), dt=dt))
+
+
+def write_with_metadata(metadata):
+    write_trajectory(simulate(PLANT, PerfectControl(PLANT), X0, 3), "never.json", metadata=metadata)
 
 
 NAN_FOUR = [0.1, np.nan, 0.1, 0.1]
@@ -191,6 +203,19 @@ ROWS = [
         InvalidTypeError,
         ["plant must be"],
     ),
+    # ---- a system's time base (from_statespace): scipy accepts any dt, so the plant checks it
+    ("dt/text/from_statespace", from_dlti, "x", InvalidTypeError, ["dt must be a sample time", "'x'"]),
+    ("dt/NaN/from_statespace", from_dlti, np.nan, NonFiniteSettingError, ["dt", "finite"]),
+    ("dt/negative/from_statespace", from_dlti, -1, InvalidParameterError, ["dt", ">= 0", "-1"]),
+    ("dt/complex/as_sample_time", as_sample_time, 1j, InvalidTypeError, ["dt", "complex"]),
+    # ---- sizes that cannot fit in memory
+    ("size/delay/Plant", lambda d: Plant(PLANT.A, PLANT.B, PLANT.C, d), 10**9, InvalidParameterError, ["delay"]),
+    ("size/horizon/MPC", lambda N: MPC(PLANT, N), 10**6, InvalidParameterError, ["horizon", "memory"]),
+    ("size/steps/simulate", lambda k: simulate(PLANT, PerfectControl(PLANT), X0, k), 10**12, InvalidParameterError, []),
+    # ---- trajectory files
+    ("trajectory/None/write_trajectory", lambda t: write_trajectory(t, "never.csv"), None, InvalidTypeError, ["traj"]),
+    ("trajectory/metadata/write_trajectory", write_with_metadata, {"x": object()}, InvalidTypeError, ["metadata['x']"]),
+    ("trajectory/metadata text/write_trajectory", write_with_metadata, "paper-c", InvalidTypeError, ["mapping"]),
 ]
 
 

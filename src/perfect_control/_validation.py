@@ -41,6 +41,7 @@ __all__ = [
     "as_history",
     "as_positive_int",
     "as_nonnegative_float",
+    "as_sample_time",
     "as_bounds",
     "as_weight",
     "as_preview",
@@ -163,6 +164,35 @@ def as_nonnegative_float(value: Any, name: str, *, positive: bool = False) -> fl
         error = InvalidParameterError if np.isfinite(v) else NonFiniteSettingError
         raise error(f"{name} must be a finite number {'>' if positive else '>='} 0, got {value!r}.")
     return v
+
+
+def as_sample_time(value: Any, name: str = "dt") -> Any:
+    """A system's time base as python-control and scipy give it: ``None``, ``True``/``False`` or a number >= 0.
+
+    Returns ``value`` unchanged (``0`` is continuous time, ``True`` discrete with
+    an unspecified period: what they mean is for the caller to decide).
+
+    Raises
+    ------
+    InvalidTypeError
+        Text, a complex number or any other object.
+    NonFiniteSettingError
+        NaN or an infinity.
+    InvalidParameterError
+        A negative number.
+    """
+    if value is None or isinstance(value, (bool, np.bool_)):
+        return value
+    if not isinstance(value, numbers.Real):
+        raise InvalidTypeError(
+            f"{name} must be a sample time (a number >= 0, 0 for continuous time), True or None, got {value!r} "
+            f"of type {type(value).__name__}."
+        )
+    if not np.isfinite(float(value)):
+        raise NonFiniteSettingError(f"{name} must be a finite sample time >= 0, got {value!r}.")
+    if value < 0:
+        raise InvalidParameterError(f"{name} must be a sample time >= 0 (0 for continuous time), got {value!r}.")
+    return value
 
 
 def _first(mask: np.ndarray) -> int:

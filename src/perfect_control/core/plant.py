@@ -16,7 +16,7 @@ from functools import cached_property
 
 import numpy as np
 
-from .._validation import as_history, as_matrix, as_positive_int, as_vector, read_only
+from .._validation import as_history, as_matrix, as_positive_int, as_sample_time, as_vector, read_only
 from ..errors import DimensionError, InvalidParameterError, InvalidTypeError
 from ._budget import augmented_bytes, plant_bytes, require_memory
 
@@ -114,6 +114,7 @@ class Plant:
             raise InvalidTypeError(
                 f"from_statespace needs a python-control or scipy.signal system with A, B, C, D and dt, got {kind}."
             )
+        as_sample_time(sys.dt, f"the {kind}'s dt")
         _require_discrete_time(sys, kind)
         A, B, C = (as_matrix(getattr(sys, key), key) for key in ("A", "B", "C"))
         D = as_matrix(np.atleast_2d(sys.D), "D")

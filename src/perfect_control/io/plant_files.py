@@ -211,6 +211,10 @@ def _parse(path: Path) -> dict[str, Any]:
         raise PlantFileError(path, None, f"malformed TOML: {exc}") from None
     except json.JSONDecodeError as exc:
         raise PlantFileError(path, None, f"malformed JSON: {exc}") from None
+    except RecursionError:
+        raise PlantFileError(
+            path, None, "nested too deeply to read; a plant file holds numbers and lists of rows of numbers"
+        ) from None
     if not isinstance(data, dict):
         raise PlantFileError(
             path, None, f"must hold a JSON object with keys A, B, C, delay, got a {type(data).__name__}"
@@ -218,11 +222,14 @@ def _parse(path: Path) -> dict[str, Any]:
     return data
 
 
-def _first_non_number(value: Any, index: tuple[int, ...] = ()) -> tuple[tuple[int, ...], Any] | None:
-    """The index and value of the first entry of a nested list that is not a real number."""
-    if isinstance(value, list):
+def _first_non_number(value: Any, index: tuple[int, ...] = (), ndim: int = 2) -> tuple[tuple[int, ...], Any] | None:
+    """The index and value of the first entry of a nested list that is not a real number.
+
+    Lists nested deeper than ``ndim`` are such entries, so the recursion never goes deeper than ``ndim``.
+    """
+    if isinstance(value, list) and len(index) < ndim:
         for i, item in enumerate(value):
-            found = _first_non_number(item, (*index, i))
+            found = _first_non_number(item, (*index, i), ndim)
             if found is not None:
                 return found
         return None
@@ -231,16 +238,26 @@ def _first_non_number(value: Any, index: tuple[int, ...] = ()) -> tuple[tuple[in
     return None
 
 
+def _show(value: Any, limit: int = 200) -> str:
+    """``repr(value)``, cut at ``limit`` characters; a list or mapping nested too deeply to print is named."""
+    if isinstance(value, (list, dict)) and value:
+        first = next(iter(value.values() if isinstance(value, dict) else value))
+        if isinstance(first, (list, dict)):
+            return f"a nested {'list' if isinstance(value, list) else 'table'}"
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 def _numbers(path: Path, key: str, value: Any, ndim: int) -> np.ndarray:
     """A nested list of numbers as an array, with the file's own words for what is wrong."""
     shape_words = "a list of rows, e.g. [[1.0, 0.0], [0.0, 1.0]]" if ndim == 2 else "a list of numbers"
     if not isinstance(value, list):
-        raise PlantFileError(path, key, f"must be {shape_words}, got {value!r}")
-    bad = _first_non_number(value)
+        raise PlantFileError(path, key, f"must be {shape_words}, got {_show(value)}")
+    bad = _first_non_number(value, ndim=ndim)
     if bad is not None:
         index, item = bad
         where = "".join(f"[{i}]" for i in index)
-        raise PlantFileError(path, key, f"entry {key}{where} is {item!r}, not a number")
+        raise PlantFileError(path, key, f"entry {key}{where} is {_show(item)}, not a number")
     if ndim == 2:
         if not value or not all(isinstance(row, list) for row in value):
             raise PlantFileError(path, key, f"must be {shape_words}, got {value!r}")
@@ -268,6 +285,14 @@ def _vector(path: Path, key: str, value: Any, size_name: str, size: int, bound: 
         scalar = "a number or " if bound else ""
         raise PlantFileError(path, key, f"must be {scalar}a list of {size_name} = {size} numbers ({exc})") from None
     out = arr.reshape(size).astype(float) if bound else np.array(checked, dtype=float)
+    wrong = np.inf if key.endswith("_min") else -np.inf  # a lower bound of +inf admits no value, as an upper -inf
+    if bound and (out == wrong).any():
+        i = int(np.flatnonzero(out == wrong)[0])
+        absent = "-inf" if wrong > 0 else "inf"
+        raise PlantFileError(
+            path, key, f"entry {i} is {'+inf' if wrong > 0 else '-inf'}, which no value can satisfy; "
+            f"for no bound write {absent} or leave {key} out"
+        )
     out.setflags(write=False)
     return out
 
