@@ -299,6 +299,12 @@ BAD_OPTIONS = [
     (["diagnose", "paper-q"], "built-in plants are paper-a, paper-b, paper-c"),
     (["frobnicate"], "invalid choice"),
     ([], "required"),
+    (["reproduce-paper", "--level", "nan"], "argument --level: expected a finite number, got 'nan'"),
+    (["diagnose", "paper-c", "--tol", "inf"], "argument --tol: expected a finite number"),
+    (["simulate", "paper-c", "--controller", "mpc:3", "--R", "nan"], "argument --R: expected a finite number"),
+    (["simulate", "paper-c", "--steps", "-3"], "argument --steps: expected a whole number >= 1, got '-3'"),
+    (["simulate", "paper-c", "--x0", "-1e-3"], "--x0: expected 2 numbers (n = 2), got 1"),
+    (["diagnose", "."], ".: is a folder, not a plant file"),
 ]
 
 
@@ -329,3 +335,87 @@ def test_controller_specs_parse_as_documented():
     assert parse_controller_spec("qp").solver is None
     mpc = parse_controller_spec("mpc:20:casadi:osqp")
     assert (mpc.kind, mpc.horizon, mpc.solver) == ("mpc", 20, "casadi:osqp")
+
+
+# ----------------------------------------------------------------------------- negative numbers
+NEGATIVE = [
+    # (options, what the run's JSON metadata must hold); argparse read each of these as an option before
+    (["--controller", "qp", "--u-min", "-1e-3"], {"bounds": {"u_min": [-1e-3] * 4}}),
+    (["--controller", "qp", "--u-max", "1e-3"], {"bounds": {"u_max": [1e-3] * 4}}),
+    (["--controller", "qp", "--u-min", "-inf", "-1e-3", "-.5", "-2", "--u-max", "1"], {"bounds": {
+        "u_min": [-np.inf, -1e-3, -0.5, -2.0], "u_max": [1.0] * 4}}),
+    (["--x0", "-1e-3", "2"], {"x0": [-1e-3, 2.0]}),
+    (["--x0", "-1e-3,-2E+1"], {"x0": [-1e-3, -20.0]}),
+    (["--y-ref", "-1", "0", "1"], {"y_ref": [-1.0, 0.0, 1.0]}),
+    (["--controller", "mpc:3", "--du-min", "-1e-2", "--du-max", "1e-2", "--y-min", "-1e3"], {"bounds": {
+        "du_min": [-1e-2] * 4, "du_max": [1e-2] * 4, "y_min": [-1e3] * 3}}),
+]
+
+
+@pytest.mark.parametrize("options,expected", NEGATIVE, ids=[" ".join(o) for o, _ in NEGATIVE])
+def test_negative_numbers_are_values_of_numeric_options(options, expected, tmp_path, capsys):
+    if any(o.startswith(("qp", "mpc")) for o in options) and not HAVE_MPC:
+        pytest.skip("OneStepQP / MPC are not in this tree")
+    out = tmp_path / "run.json"
+    assert main(["simulate", "paper-c", *options, "--steps", "2", "--out", str(out)]) == 0, capsys.readouterr().err
+    meta = json.loads(out.read_text())["metadata"]
+    for key, value in expected.items():
+        got = {k: meta[key][k] for k in value} if key == "bounds" else meta[key]
+        assert got == value, (key, got)
+
+
+def test_every_numeric_option_takes_a_negative_number():
+    from perfect_control.cli.inputs import attach_numbers
+    from perfect_control.cli.parser import NUMBER_LISTS, NUMBER_OPTIONS, build_parser
+
+    parser = build_parser()
+    subparsers = next(a for a in parser._actions if a.choices and "simulate" in a.choices).choices
+    numeric = set()
+    for sub in subparsers.values():
+        for action in sub._actions:
+            takes_numbers = action.type is not None and action.type.__name__ in ("finite_float", "positive_int")
+            if takes_numbers or (action.nargs == "+" and action.metavar in ("X", "Y", "U", "DU")):
+                numeric.update(o for o in action.option_strings if o.startswith("--"))
+    assert numeric == NUMBER_LISTS | NUMBER_OPTIONS  # every numeric option is handled, and nothing else
+    for option in sorted(NUMBER_OPTIONS - {"--steps"}):
+        command = "reproduce-paper" if option == "--level" else "diagnose" if option == "--tol" else "simulate"
+        plant = [] if command == "reproduce-paper" else ["paper-c"]
+        args = parser.parse_args([command, *plant, option, "-1e-3"])
+        assert getattr(args, option[2:].replace("-", "_")) == -1e-3
+    args = parser.parse_args(["simulate", "--x0", "-1e-3", "2", "paper-c", "--y-ref", "-1", "--steps", "3"])
+    assert (args.x0, args.plant, args.y_ref, args.steps) == (["-1e-3,2"], "paper-c", ["-1"], 3)
+    words = ["--x0", "-1", "x", "--level", "-1", "-2", "--", "--x0", "-1"]  # one value for --level; none after --
+    attached = attach_numbers(words, NUMBER_LISTS, NUMBER_OPTIONS)
+    assert attached == ["--x0=-1", "x", "--level=-1", "-2", "--", "--x0", "-1"]
+
+
+# ----------------------------------------------------------------------------- failures in the loop
+@needs_qp
+def test_a_solver_library_raising_mid_run_is_one_line_and_exit_code_1(monkeypatch, capsys, tmp_path):
+    from perfect_control.solvers.osqp_solver import OSQPSolver
+
+    real, calls = OSQPSolver._run, []
+
+    def broken(self):
+        calls.append(1)
+        if len(calls) > 3:
+            raise ValueError("osqp: workspace not initialised")  # as a library's own exception
+        return real(self)
+
+    monkeypatch.setattr(OSQPSolver, "_run", broken)
+    out = tmp_path / "run.csv"
+    assert main(["simulate", "paper-c", "--controller", "qp:osqp", "--steps", "10", "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err, err
+    assert "solver failure at step" in err and "ValueError" in err and "workspace not initialised" in err
+    assert "_Counted" not in err and not out.exists()
+
+
+def test_a_diverging_run_says_at_which_step(tmp_path, capsys):
+    path = tmp_path / "unstable.toml"
+    path.write_text("delay = 1\nA = [[1e30, 0.0], [0.0, 1e30]]\nB = [[1.0], [0.0]]\nC = [[1.0, 0.0]]\nx0 = [1, 1]\n")
+    assert main(["simulate", str(path), "--steps", "30"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "RuntimeWarning" not in err, err
+    assert "diverged" in err and "non-finite at step 11" in err and "PerfectControl" in err
+    assert "_Counted" not in err  # no private class names in messages

@@ -143,6 +143,12 @@ def test_bad_files_get_one_line_naming_file_field_and_problem(tmp_path, case, na
 def test_missing_files_and_unknown_names(tmp_path):
     with pytest.raises(PlantFileError, match="no such file"):
         load_plant(tmp_path / "absent.toml")
+    (tmp_path / "folder.toml").mkdir()  # a folder is not reported as missing
+    for path in (tmp_path / "folder.toml", tmp_path):
+        with pytest.raises(PlantFileError, match="is a folder, not a plant file"):
+            load_plant(path)
+    with pytest.raises(PlantFileError, match="is a folder, not a plant file"):
+        read_plant_file(tmp_path / "folder.toml")
     with pytest.raises(PlantFileError, match="built-in plants are paper-a, paper-b, paper-c"):
         load_plant("paper-z")
 

@@ -165,3 +165,44 @@ def test_simulate_batch_refuses_nonlinear_controllers_and_bad_shapes():
         simulate_batch(plant, law, np.zeros((4, 2)), 3, u_history=np.zeros((3, 1, 2)))
     with pytest.raises(NonFiniteError):
         simulate_batch(plant, law, np.full((4, 2), np.nan), 3)
+
+
+def _unstable():
+    from perfect_control import Plant
+
+    return Plant(np.diag([1e30, 1e30]), [[1.0], [0.0]], [[1.0, 0.0]], 1)  # x2 grows by 1e30 a step: inf at k = 11
+
+
+class _Blind:
+    """A controller that takes any state, infinite ones included."""
+
+    def control(self, x, u_past, y_ref):
+        return np.zeros(1)
+
+
+class _Wrapper:
+    """A private wrapper that says what it wraps, as the console script's step counter does."""
+
+    def __init__(self, inner):
+        self.__wrapped__ = inner
+
+    def control(self, x, u_past, y_ref):
+        return self.__wrapped__.control(x, u_past, y_ref)
+
+
+@pytest.mark.parametrize("controller", [PerfectControl(_unstable()), _Blind(), _Wrapper(_Blind())])
+def test_a_diverging_run_names_the_step_where_the_state_became_non_finite(controller, recwarn):
+    with pytest.raises(NonFiniteError) as info:
+        simulate(_unstable(), controller, [1.0, 1.0], 30)
+    message = str(info.value)
+    assert "diverged" in message and "non-finite at step 11" in message and "= inf" in message
+    assert "max |x(10)| = 1e+300" in message
+    name = type(getattr(controller, "__wrapped__", controller)).__name__
+    assert f"controller {name}." in message and "_Wrapper" not in message
+    assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]  # the error says it all
+
+
+def test_a_wrapped_controller_is_named_by_what_it_wraps():
+    plant = random_plant(rng_for(9), 2, 2, 2, delay=2)
+    with pytest.raises(DimensionError, match="The controller BadController returned it at step 0"):
+        simulate(plant, _Wrapper(BadController(np.ones(3))), np.ones(2), 5)

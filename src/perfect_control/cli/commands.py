@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from ..errors import SolverError
+from ..errors import PerfectControlError, SolverError
 from ..plotting import FIGURE_FORMATS
 from ..tables import format_table
 from .inputs import (
@@ -98,15 +98,29 @@ class Progress:
 
 
 class _Counted:
-    """Wraps a controller: counts its steps (for messages and the progress bar), forwards the rest."""
+    """Wraps a controller: counts its steps (for messages and the progress bar), forwards the rest.
 
-    def __init__(self, controller: Any, progress: Progress | None = None) -> None:
-        self._inner = controller
+    An exception from outside the package (a solver library's own) becomes a
+    :class:`~perfect_control.errors.SolverError` naming the controller and the
+    step, so the command reports it as a solver failure in one line.
+    """
+
+    def __init__(self, controller: Any, progress: Progress | None = None, label: str = "") -> None:
+        self._inner = self.__wrapped__ = controller  # __wrapped__: messages name the controller, not this class
         self._progress = progress
+        self._label = label or type(controller).__name__
         self.calls = 0
 
     def control(self, x, u_past, y_ref):
-        u = self._inner.control(x, u_past, y_ref)
+        try:
+            u = self._inner.control(x, u_past, y_ref)
+        except Exception as exc:
+            if isinstance(exc, PerfectControlError):
+                raise
+            raise SolverError(
+                f"{type(exc).__name__} raised inside {self._label} (not by perfect-control): {exc}",
+                getattr(exc, "record", None),
+            ) from exc
         self.calls += 1
         if self._progress is not None:
             self._progress.update()
@@ -234,7 +248,7 @@ def cmd_simulate(args) -> int:
         print(f"note: {spec.text} ignores the plant file's bounds {', '.join(ignored)}", file=sys.stderr)
     controller = make_controller(spec, plant, bounds, args)
     progress = Progress(args.steps, f"simulate {spec.text}", enabled=True if args.progress else None)
-    counted = _Counted(controller, progress)
+    counted = _Counted(controller, progress, spec.text)
     failure = None
     try:
         traj = simulate(plant, counted, x0, args.steps, y_ref=y_ref)
@@ -299,7 +313,7 @@ def cmd_compare(args) -> int:
     progress = Progress(calls, "compare", enabled=True if args.progress else None)
     wrapped = controllers
     if progress.enabled:
-        wrapped = {name: _Counted(c, progress) for name, c in controllers.items()}
+        wrapped = {name: _Counted(c, progress, name) for name, c in controllers.items()}
     try:
         report = compare_runs(
             plant, wrapped, x0, args.steps, y_ref=y_ref, mode=args.mode, reference="law" if has_law else None

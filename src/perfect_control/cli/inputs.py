@@ -13,6 +13,7 @@ exit code 2.
 from __future__ import annotations
 
 import argparse
+import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,8 +34,10 @@ __all__ = [
     "refuse_given_bounds",
     "expectation",
     "numbers",
+    "attach_numbers",
     "sized",
     "positive_int",
+    "finite_float",
     "check_suffix",
     "prepare_parent",
     "run_setup",
@@ -172,6 +175,42 @@ def numbers(tokens: list[str] | None, option: str) -> list[float] | None:
     return values
 
 
+#: A number as the command line writes it: 1, -1e-3, .5, +2., inf, -inf, nan; or a comma list of them.
+_NUMBER = r"[+-]?(?:(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?|inf|infinity|nan)"
+_NUMBERS = re.compile(rf"{_NUMBER}(?:,{_NUMBER})*", re.IGNORECASE)
+
+
+def attach_numbers(argv: list[str], many: frozenset[str], one: frozenset[str]) -> list[str]:
+    """``--u-min -1e-3`` as ``--u-min=-1e-3``: numbers after a numeric option are that option's values.
+
+    argparse takes a word that starts with ``-`` for an option unless it looks
+    like a plain negative number (``-1``, ``-0.5``; not ``-1e-3`` or
+    ``-inf``), and so refuses ``--u-min -1e-3`` and ``--x0 -1e-3 2`` with
+    "expected at least one argument". This joins the numbers that follow an
+    option of ``many`` (``nargs="+"``) into one ``--opt=a,b`` word, and the
+    one number after an option of ``one`` into ``--opt=a``, which argparse
+    reads as that option's value. Other words, and everything after ``--``,
+    are left as they are.
+    """
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        word = argv[i]
+        i += 1
+        if word == "--":
+            out += argv[i - 1 :]
+            break
+        if word in many or word in one:
+            values = []
+            while i < len(argv) and _NUMBERS.fullmatch(argv[i]) and (word in many or not values):
+                values.append(argv[i])
+                i += 1
+            if values:
+                word = f"{word}={','.join(values)}"
+        out.append(word)
+    return out
+
+
 def _is_float(text: str) -> bool:
     try:
         float(text)
@@ -261,6 +300,17 @@ def expectation(spec: ControllerSpec, args, bounded: bool):
     if spec.kind == "qp" and not bounded:
         return Expectation("near law", answered, reason="Tikhonov bias eps ||r|| / sigma_r^3")
     return Expectation("= law if bounds inactive", answered, reason="the law ignores the input bounds")
+
+
+def finite_float(text: str) -> float:
+    """An option's number; NaN and infinities are refused here, so the message names the option."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
 
 
 def positive_int(text: str) -> int:

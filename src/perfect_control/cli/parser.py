@@ -10,13 +10,23 @@ sub-parser's default ``func`` is the command that runs it (in
 from __future__ import annotations
 
 import argparse
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 
 from . import commands
-from .inputs import PROG, SPEC_HELP, UsageError, controller_list, parse_controller_spec, positive_int
+from .inputs import (
+    PROG,
+    SPEC_HELP,
+    UsageError,
+    attach_numbers,
+    controller_list,
+    finite_float,
+    parse_controller_spec,
+    positive_int,
+)
 
-__all__ = ["build_parser", "COMMANDS"]
+__all__ = ["build_parser", "COMMANDS", "NUMBER_LISTS", "NUMBER_OPTIONS"]
 
 
 class _Parser(argparse.ArgumentParser):
@@ -26,6 +36,16 @@ class _Parser(argparse.ArgumentParser):
 
     def error(self, message: str):  # one readable line, exit code 2
         raise UsageError(f"{self.prog}: {message} (see {self.prog} --help)")
+
+    def parse_known_args(self, args=None, namespace=None):  # negative numbers as values: see attach_numbers
+        args = sys.argv[1:] if args is None else list(args)
+        return super().parse_known_args(attach_numbers(args, NUMBER_LISTS, NUMBER_OPTIONS), namespace)
+
+
+#: Options that take one or more numbers (``nargs="+"``) and options that take one number: the words after
+#: them that are numbers are their values, negative ones included (``--u-min -1e-3``, ``--x0 -1e-3 2``).
+NUMBER_LISTS = frozenset({"--x0", "--y-ref", "--u-min", "--u-max", "--du-min", "--du-max", "--y-min", "--y-max"})
+NUMBER_OPTIONS = frozenset({"--steps", "--eps", "--R", "--R-delta", "--tol", "--level"})
 
 
 _PLANT_HELP = "a built-in plant (paper-a, paper-b, paper-c) or a .toml / .json plant file"
@@ -58,9 +78,9 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
         choices=("min-norm", "normal-equations", "tikhonov", "least-squares"),
         help="one-step QP formulation for qp controllers (default: min-norm)",
     )
-    p.add_argument("--eps", type=float, default=None, help="Tikhonov weight for --formulation tikhonov")
-    p.add_argument("--R", type=float, default=None, help="MPC input weight R (scalar; default: MPC's)")
-    p.add_argument("--R-delta", dest="R_delta", type=float, default=None, help="MPC input-rate weight (scalar)")
+    p.add_argument("--eps", type=finite_float, default=None, help="Tikhonov weight for --formulation tikhonov")
+    p.add_argument("--R", type=finite_float, default=None, help="MPC input weight R (scalar; default: MPC's)")
+    p.add_argument("--R-delta", dest="R_delta", type=finite_float, default=None, help="MPC input-rate weight (scalar)")
     _progress_option(p)
 
 
@@ -80,7 +100,7 @@ def _no_options(p: argparse.ArgumentParser) -> None:
 
 def _diagnose_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("plant", metavar="PLANT", help=_PLANT_HELP)
-    p.add_argument("--tol", type=float, default=None, help="rank threshold (default: max(m, n) eps sigma_max)")
+    p.add_argument("--tol", type=finite_float, default=None, help="rank threshold (default: max(m, n) eps sigma_max)")
     p.add_argument("--json", action="store_true", help="print the diagnosis as JSON")
 
 
@@ -126,7 +146,9 @@ def _compare_options(p: argparse.ArgumentParser) -> None:
 def _reproduce_paper_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="paper-figures", help="folder for figures and summary (default: paper-figures)")
     p.add_argument("--steps", type=positive_int, default=12, help="simulation steps (default: 12)")
-    p.add_argument("--level", type=float, default=1.0, help="the non-zero reference on every output (default: 1)")
+    p.add_argument(
+        "--level", type=finite_float, default=1.0, help="the non-zero reference on every output (default: 1)"
+    )
     _progress_option(p)
 
 

@@ -27,7 +27,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from .._validation import as_positive_int, as_real_array, as_vector
-from ..errors import DimensionError, InvalidTypeError, NonFiniteError
+from ..errors import DimensionError, InvalidTypeError, NonFiniteError, PerfectControlError
 from ._budget import require_memory, trajectory_bytes
 from ._step_inputs import is_exact_finite
 from .plant import Plant, as_plant
@@ -236,6 +236,7 @@ def simulate(
     return _closed_loop(plant, controller, x0, steps, y_ref, u_history, disturbance, check_u=True)
 
 
+@np.errstate(over="ignore", invalid="ignore")  # a run that overflows is reported with its step, not warned about
 def _closed_loop(
     plant: Plant, controller: Any, x0, steps: int, y_ref, u_history, disturbance, *, check_u: bool
 ) -> Trajectory:
@@ -266,7 +267,12 @@ def _closed_loop(
     for k in range(steps):
         refs[k] = reference(k)
         u_past = inputs[k : k + d - 1][::-1]  # u(k-1), ..., u(k-d+1)
-        u = controller.control(xs[k], u_past, reference(k + d))
+        try:
+            u = controller.control(xs[k], u_past, reference(k + d))
+        except PerfectControlError as exc:  # refused x(k): say that the loop diverged, and where
+            if not np.isfinite(xs[k]).all():
+                raise _diverged(xs, k, controller) from exc
+            raise
         if check_u and not is_exact_finite(u, u_shape):  # the cheap check, else the full one
             u = _checked_input(u, k, controller, nu)
         us[k] = u
@@ -277,10 +283,18 @@ def _closed_loop(
             x_next = x_next + wk
         xs[k + 1] = x_next
     refs[steps] = reference(steps)
+    if not np.isfinite(xs).all():  # a controller that accepted a non-finite state
+        raise _diverged(xs, int(np.flatnonzero(~np.isfinite(xs).all(axis=1))[0]), controller)
     ys = xs @ plant.C.T
     for a in (xs, us, ys, refs, history):
         a.setflags(write=False)
     return Trajectory(x=xs, u=us, y=ys, y_ref=refs, u_history=history, delay=d)
+
+
+def _label(controller: Any) -> str:
+    """The class name of a controller for messages; a wrapper that sets ``__wrapped__`` names what it wraps."""
+    inner = getattr(controller, "__wrapped__", None)
+    return type(controller if inner is None else inner).__name__
 
 
 def _checked_input(u, k: int, controller: Any, nu: int) -> np.ndarray:
@@ -288,7 +302,18 @@ def _checked_input(u, k: int, controller: Any, nu: int) -> np.ndarray:
     try:
         return as_vector(u, f"the controller's u({k})", nu)
     except (DimensionError, NonFiniteError, InvalidTypeError) as exc:
-        raise type(exc)(f"{exc} The controller {type(controller).__name__} returned it at step {k}.") from None
+        raise type(exc)(f"{exc} The controller {_label(controller)} returned it at step {k}.") from None
+
+
+def _diverged(xs: np.ndarray, k: int, controller: Any) -> NonFiniteError:
+    """The error of a run whose state ``x(k)`` (k >= 1: x0 is checked) overflowed to inf or NaN."""
+    i = int(np.flatnonzero(~np.isfinite(xs[k]))[0])
+    return NonFiniteError(
+        f"the closed loop diverged: the state became non-finite at step {k}, x({k})[{i}] = {xs[k, i]} "
+        f"(max |x({k - 1})| = {np.abs(xs[k - 1]).max():.3g}) under the controller {_label(controller)}. "
+        "The loop is unstable or its numbers outgrew floating point: simulate fewer steps, or check the "
+        "closed-loop poles (diagnose)."
+    )
 
 
 @dataclass(frozen=True)

@@ -134,6 +134,8 @@ def load_plant(name_or_path: str | Path) -> PlantSpec:
         plant, x0 = paper_example(key)
         x0.setflags(write=False)
         return PlantSpec(plant=plant, x0=x0, source=key)
+    if path.is_dir():
+        raise PlantFileError(text, None, "is a folder, not a plant file; name a .toml or .json file")
     if path.suffix.lower() in _SUFFIXES or path.parent != Path("."):
         raise PlantFileError(text, None, "no such file")
     raise PlantFileError(
@@ -203,6 +205,8 @@ def _parse(path: Path) -> dict[str, Any]:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise PlantFileError(path, None, "no such file") from None
+    except IsADirectoryError:
+        raise PlantFileError(path, None, "is a folder, not a plant file; name a .toml or .json file") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise PlantFileError(path, None, f"cannot be read ({exc})") from None
     try:
