@@ -129,3 +129,34 @@ def test_targets_are_reported_not_asserted(quick_run):
     states = re.findall(r"\| (met|\*\*missed\*\*|not measured) \|\s*$", summary, flags=re.M)
     assert states, summary
     assert "MPC per step, N = 20 — example C" in summary
+
+
+def _extras() -> tuple[set[str], dict[str, set[str]]]:
+    """The package's dependencies and its extras, as distribution names."""
+    if sys.version_info >= (3, 11):
+        import tomllib
+    else:  # pragma: no cover - Python 3.10
+        import tomli as tomllib
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))["project"]
+
+    def names(requirements: list[str]) -> set[str]:
+        return {re.match(r"[A-Za-z0-9_.-]+", r)[0].lower().replace("_", "-") for r in requirements}
+
+    return names(project["dependencies"]), {k: names(v) for k, v in project["optional-dependencies"].items()}
+
+
+def test_the_bench_extra_brings_what_the_benchmarks_require():
+    """``pip install ".[bench]"`` then ``benchmarks/run.py`` works: each package a benchmark asks for is in it."""
+    base, extras = _extras()
+    sources = [p.read_text(encoding="utf-8") for p in (ROOT / "benchmarks").glob("*.py")]
+    asked = {m.lower() for text in sources for m in re.findall(r"pip install ([\w-]+)\)", text)}
+    assert "daqp" in asked  # the exact reference of the MPC cases
+    assert asked - base - extras["bench"] == set()
+
+
+def test_every_extra_the_readme_names_exists():
+    _, extras = _extras()
+    named = set()
+    for doc in (ROOT / "README.md", ROOT / "benchmarks" / "README.md"):
+        named |= set(re.findall(r"""(?:\.|perfect-control)\[(\w+)\]""", doc.read_text(encoding="utf-8")))
+    assert named and named <= set(extras), named - set(extras)
