@@ -104,6 +104,16 @@ def test_permissions_are_those_of_the_old_file_or_of_open(tmp_path):
     assert (tmp_path / "new.txt").stat().st_mode & 0o777 == reference.stat().st_mode & 0o777
 
 
+def test_a_symbolic_link_keeps_pointing_at_the_rewritten_file(tmp_path):
+    real = tmp_path / "real.csv"
+    real.write_bytes(OLD)
+    link = tmp_path / "link.csv"
+    link.symlink_to(real)
+    with atomic_write(link) as fh:
+        fh.write("new")
+    assert link.is_symlink() and real.read_text() == "new" and temporaries(tmp_path) == []
+
+
 def test_errors_name_the_file_asked_for(tmp_path, full_disk):
     path = tmp_path / "f.csv"
     path.write_bytes(OLD)

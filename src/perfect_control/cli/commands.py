@@ -415,8 +415,10 @@ def cmd_reproduce_paper(args) -> int:
     print(format_summary(runs))
     progress = Progress(2 * len(runs), "figures", enabled=True if args.progress else None)
     _headless()
-    written = write_paper_outputs(runs, args.out, level=args.level, progress=progress.update)
-    progress.close()
+    try:
+        written = write_paper_outputs(runs, args.out, level=args.level, progress=progress.update)
+    finally:  # the bar's line ends before any message, Ctrl-C's included
+        progress.close()
     print(f"\nwrote {len(written)} files to {args.out}")
     bad = [r.name for r in runs if r.theorem_conditions and r.zero_ref_max_output > 1e-12]
     if bad:

@@ -48,7 +48,8 @@ def atomic_write(
 
     ``mode`` is ``"w"`` (text, with ``encoding`` and ``newline`` as for
     :func:`open`) or ``"wb"`` (bytes). The new file gets the old file's
-    permissions, or those of a file made by ``open()``.
+    permissions, or those of a file made by ``open()``; when ``path`` is a
+    symbolic link, the file it points to is replaced and the link kept.
 
     Raises
     ------
@@ -59,8 +60,9 @@ def atomic_write(
     if mode not in ("w", "wb"):
         raise InvalidParameterError(f"atomic_write writes whole files: mode must be 'w' or 'wb', got {mode!r}.")
     path = Path(path)
+    target = Path(os.path.realpath(path)) if path.is_symlink() else path  # a link's file is written, not the link
     try:
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=TEMPORARY_SUFFIX)
+        fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{path.name}.", suffix=TEMPORARY_SUFFIX)
     except OSError as exc:  # no such folder, no permission: name the file asked for, not the temporary one
         raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from exc
     try:
@@ -72,11 +74,11 @@ def atomic_write(
         raise
     try:
         with fh:
-            os.chmod(tmp, os.stat(path).st_mode & 0o7777 if path.exists() else _new_file_mode())
+            os.chmod(tmp, os.stat(target).st_mode & 0o7777 if target.exists() else _new_file_mode())
             yield fh
             fh.flush()
             os.fsync(fh.fileno())
-        os.replace(tmp, path)
+        os.replace(tmp, target)
     except OSError as exc:
         _remove(tmp)
         if exc.filename is not None and exc.filename != tmp:
