@@ -409,6 +409,16 @@ def test_a_solver_library_raising_mid_run_is_one_line_and_exit_code_1(monkeypatc
     assert err.count("\n") == 1 and "Traceback" not in err, err
     assert "solver failure at step" in err and "ValueError" in err and "workspace not initialised" in err
     assert "_Counted" not in err and not out.exists()
+    rows = {}
+    for progress in ([], ["--progress"]):  # compare files the exception itself, the same with a progress bar
+        calls.clear()
+        report = tmp_path / f"report{len(progress)}.csv"
+        argv = ["compare", "paper-c", "--controllers", "law,qp:osqp", "--steps", "10", "--out", str(report)]
+        assert main([*argv, *progress]) == 1
+        with open(report, newline="") as fh:
+            rows[len(progress)] = next(csv.DictReader(fh))
+    assert rows[0]["verdict"] == rows[1]["verdict"] == "failed"
+    assert rows[0]["message"] == rows[1]["message"] and "ValueError" in rows[0]["message"]
 
 
 def test_a_diverging_run_says_at_which_step(tmp_path, capsys):

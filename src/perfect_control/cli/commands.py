@@ -100,22 +100,27 @@ class Progress:
 class _Counted:
     """Wraps a controller: counts its steps (for messages and the progress bar), forwards the rest.
 
-    An exception from outside the package (a solver library's own) becomes a
-    :class:`~perfect_control.errors.SolverError` naming the controller and the
-    step, so the command reports it as a solver failure in one line.
+    With ``library_errors``, an exception from outside the package (a solver
+    library's own) becomes a :class:`~perfect_control.errors.SolverError`
+    naming the controller, so ``simulate`` reports it as a solver failure at
+    its step in one line. ``compare`` leaves it off: the comparison files
+    every exception of a controller itself, with or without a progress bar.
     """
 
-    def __init__(self, controller: Any, progress: Progress | None = None, label: str = "") -> None:
+    def __init__(
+        self, controller: Any, progress: Progress | None = None, label: str = "", library_errors: bool = False
+    ) -> None:
         self._inner = self.__wrapped__ = controller  # __wrapped__: messages name the controller, not this class
         self._progress = progress
         self._label = label or type(controller).__name__
+        self._library_errors = library_errors
         self.calls = 0
 
     def control(self, x, u_past, y_ref):
         try:
             u = self._inner.control(x, u_past, y_ref)
         except Exception as exc:
-            if isinstance(exc, PerfectControlError):
+            if isinstance(exc, PerfectControlError) or not self._library_errors:
                 raise
             raise SolverError(
                 f"{type(exc).__name__} raised inside {self._label} (not by perfect-control): {exc}",
@@ -248,7 +253,7 @@ def cmd_simulate(args) -> int:
         print(f"note: {spec.text} ignores the plant file's bounds {', '.join(ignored)}", file=sys.stderr)
     controller = make_controller(spec, plant, bounds, args)
     progress = Progress(args.steps, f"simulate {spec.text}", enabled=True if args.progress else None)
-    counted = _Counted(controller, progress, spec.text)
+    counted = _Counted(controller, progress, spec.text, library_errors=True)
     failure = None
     try:
         traj = simulate(plant, counted, x0, args.steps, y_ref=y_ref)
