@@ -42,6 +42,7 @@ __all__ = [
     "as_positive_int",
     "as_nonnegative_float",
     "as_dead_times",
+    "as_sample_time",
     "as_bounds",
     "as_weight",
     "as_preview",
@@ -194,6 +195,35 @@ def as_dead_times(value: Any, name: str, size: int, *, integer: bool, minimum: f
             f"{name}[{i}] must be a whole number of samples for a discrete-time model, got {arr[i]:g}."
         )
     return arr.astype(float)
+
+
+def as_sample_time(value: Any, name: str = "dt") -> Any:
+    """A system's time base as python-control and scipy give it: ``None``, ``True``/``False`` or a number >= 0.
+
+    Returns ``value`` unchanged (``0`` is continuous time, ``True`` discrete with
+    an unspecified period: what they mean is for the caller to decide).
+
+    Raises
+    ------
+    InvalidTypeError
+        Text, a complex number or any other object.
+    NonFiniteSettingError
+        NaN or an infinity.
+    InvalidParameterError
+        A negative number.
+    """
+    if value is None or isinstance(value, (bool, np.bool_)):
+        return value
+    if not isinstance(value, numbers.Real):
+        raise InvalidTypeError(
+            f"{name} must be a sample time (a number >= 0, 0 for continuous time), True or None, got {value!r} "
+            f"of type {type(value).__name__}."
+        )
+    if not np.isfinite(float(value)):
+        raise NonFiniteSettingError(f"{name} must be a finite sample time >= 0, got {value!r}.")
+    if value < 0:
+        raise InvalidParameterError(f"{name} must be a sample time >= 0 (0 for continuous time), got {value!r}.")
+    return value
 
 
 def _first(mask: np.ndarray) -> int:

@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from ..errors import SolverError
+from ..errors import PerfectControlError, SolverError
 from ..plotting import FIGURE_FORMATS
 from ..tables import format_table
 from .inputs import (
@@ -98,15 +98,34 @@ class Progress:
 
 
 class _Counted:
-    """Wraps a controller: counts its steps (for messages and the progress bar), forwards the rest."""
+    """Wraps a controller: counts its steps (for messages and the progress bar), forwards the rest.
 
-    def __init__(self, controller: Any, progress: Progress | None = None) -> None:
-        self._inner = controller
+    With ``library_errors``, an exception from outside the package (a solver
+    library's own) becomes a :class:`~perfect_control.errors.SolverError`
+    naming the controller, so ``simulate`` reports it as a solver failure at
+    its step in one line. ``compare`` leaves it off: the comparison files
+    every exception of a controller itself, with or without a progress bar.
+    """
+
+    def __init__(
+        self, controller: Any, progress: Progress | None = None, label: str = "", library_errors: bool = False
+    ) -> None:
+        self._inner = self.__wrapped__ = controller  # __wrapped__: messages name the controller, not this class
         self._progress = progress
+        self._label = label or type(controller).__name__
+        self._library_errors = library_errors
         self.calls = 0
 
     def control(self, x, u_past, y_ref):
-        u = self._inner.control(x, u_past, y_ref)
+        try:
+            u = self._inner.control(x, u_past, y_ref)
+        except Exception as exc:
+            if isinstance(exc, PerfectControlError) or not self._library_errors:
+                raise
+            raise SolverError(
+                f"{type(exc).__name__} raised inside {self._label} (not by perfect-control): {exc}",
+                getattr(exc, "record", None),
+            ) from exc
         self.calls += 1
         if self._progress is not None:
             self._progress.update()
@@ -243,14 +262,17 @@ def cmd_simulate(args) -> int:
         print(f"note: {spec.text} ignores the plant file's bounds {', '.join(ignored)}", file=sys.stderr)
     controller = make_controller(spec, plant, bounds, args)
     progress = Progress(args.steps, f"simulate {spec.text}", enabled=True if args.progress else None)
-    counted = _Counted(controller, progress)
+    counted = _Counted(controller, progress, spec.text, library_errors=True)
+    failure = None
     try:
         traj = simulate(plant, counted, x0, args.steps, y_ref=y_ref)
     except SolverError as exc:
+        failure = exc
+    finally:  # the bar's line ends before any message, Ctrl-C's included
         progress.close()
-        print(f"{PROG}: solver failure at step {counted.calls} of {spec.text}: {exc}", file=sys.stderr)
+    if failure is not None:
+        print(f"{PROG}: solver failure at step {counted.calls} of {spec.text}: {failure}", file=sys.stderr)
         return EXIT_FOUND
-    progress.close()
     d = plant.delay
     err = abs(traj.output_error[d:]).max() if traj.steps >= d else float("nan")
     print(
@@ -288,7 +310,7 @@ def cmd_compare(args) -> int:
     plot_agreement = check_suffix(args.plot_agreement, FIGURE_FORMATS, "--plot-agreement")
     spec_plant = _load(args)
     plant = spec_plant.plant
-    x0, y_ref, all_bounds = run_setup(args, spec_plant)
+    x0, y_ref, all_bounds = run_setup(args, spec_plant, runs=len(specs) + 1)
     controllers, expectations = {}, {}
     for spec in specs:
         bounds, _ = bounds_for(spec, all_bounds)
@@ -303,11 +325,15 @@ def cmd_compare(args) -> int:
     # in closed-loop mode, is asked again at every other controller's states
     calls = args.steps * (others + has_law * (1 + (others if args.mode == "closed-loop" else 0)))
     progress = Progress(calls, "compare", enabled=True if args.progress else None)
-    wrapped = {name: _Counted(c, progress) for name, c in controllers.items()} if progress.enabled else controllers
-    report = compare_runs(
-        plant, wrapped, x0, args.steps, y_ref=y_ref, mode=args.mode, reference="law" if has_law else None
-    )
-    progress.close()
+    wrapped = controllers
+    if progress.enabled:
+        wrapped = {name: _Counted(c, progress, name) for name, c in controllers.items()}
+    try:
+        report = compare_runs(
+            plant, wrapped, x0, args.steps, y_ref=y_ref, mode=args.mode, reference="law" if has_law else None
+        )
+    finally:
+        progress.close()
     print(report)
     print()
     results = {row.controller: expectations[row.controller].judge(row) for row in report}
@@ -345,11 +371,14 @@ def _write_report(report, path: Path, results: dict[str, str], expectations) -> 
     import json
     from dataclasses import asdict
 
+    from ..io.atomic import atomic_write
+
     suffix = path.suffix.lower()
     if suffix == ".csv":
         report.to_csv(path)
-    elif suffix == ".md":
-        path.write_text(report.to_markdown(), encoding="utf-8")
+        return
+    if suffix == ".md":
+        text = report.to_markdown()
     else:
         rows = [
             {**asdict(r), "expected": expectations[r.controller].label, "result": results[r.controller]} for r in report
@@ -363,7 +392,9 @@ def _write_report(report, path: Path, results: dict[str, str], expectations) -> 
             "sigma_r": report.sigma_r,
             "rows": rows,
         }
-        path.write_text(json.dumps(doc, indent=2, default=float) + "\n", encoding="utf-8")
+        text = json.dumps(doc, indent=2, default=float) + "\n"
+    with atomic_write(path) as fh:
+        fh.write(text)
 
 
 def _compare_figure(plant, specs: list[ControllerSpec], all_bounds, x0, y_ref, args, path: Path) -> None:
@@ -398,8 +429,10 @@ def cmd_reproduce_paper(args) -> int:
     print(format_summary(runs))
     progress = Progress(2 * len(runs), "figures", enabled=True if args.progress else None)
     _headless()
-    written = write_paper_outputs(runs, args.out, level=args.level, progress=progress.update)
-    progress.close()
+    try:
+        written = write_paper_outputs(runs, args.out, level=args.level, progress=progress.update)
+    finally:  # the bar's line ends before any message, Ctrl-C's included
+        progress.close()
     print(f"\nwrote {len(written)} files to {args.out}")
     bad = [r.name for r in runs if r.theorem_conditions and r.zero_ref_max_output > 1e-12]
     if bad:

@@ -14,6 +14,7 @@ import re
 import sys
 from pathlib import Path
 
+from ..io.atomic import atomic_write
 from .commands import EXIT_FOUND, EXIT_OK
 from .inputs import PROG, UsageError, positive_int
 
@@ -99,7 +100,8 @@ def _summarize(args: argparse.Namespace) -> int:
         out = Path(args.out)
         if out.suffix.lower() not in (".md", ".txt"):
             raise UsageError(f"{PROG} study summarize: --out {args.out}: the file name must end in .md or .txt")
-        out.write_text(summary.text(markdown=out.suffix.lower() == ".md"), encoding="utf-8")
+        with atomic_write(out) as fh:
+            fh.write(summary.text(markdown=out.suffix.lower() == ".md"))
     return EXIT_OK if summary.passed else EXIT_FOUND
 
 

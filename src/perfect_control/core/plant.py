@@ -21,11 +21,13 @@ from .._validation import (
     as_matrix,
     as_nonnegative_float,
     as_positive_int,
+    as_sample_time,
     as_vector,
     read_only,
     restore_read_only,
 )
 from ..errors import DimensionError, InvalidParameterError, InvalidTypeError
+from ._budget import augmented_bytes, plant_bytes, require_memory
 from .delays import DelayStructure, lift_state, resolve_discrete_delays
 
 __all__ = ["Plant", "as_plant"]
@@ -92,6 +94,12 @@ class Plant:
         A, B, C, delay, self._structure = resolve_discrete_delays(A, B, C, delay, input_delay, self.dt)
         self.A, self.B, self.C = A, B, C
         self.delay = as_positive_int(delay, "delay")
+        nu, ny, d = B.shape[1], C.shape[0], self.delay
+        require_memory(
+            plant_bytes(n, nu, ny, d),
+            f"delay d = {d} (an augmented state of dimension n + (d-1) nu = {n + (d - 1) * nu})",
+            "Use a smaller delay: the plant's free response and its law are sized by it.",
+        )
         self.name = str(name)
         self.description = str(description)
 
@@ -153,6 +161,7 @@ class Plant:
             raise InvalidTypeError(
                 f"from_statespace needs a python-control or scipy.signal system with A, B, C, D and dt, got {kind}."
             )
+        as_sample_time(sys.dt, f"the {kind}'s dt")
         A, B, C = (as_matrix(getattr(sys, key), key) for key in ("A", "B", "C"))
         D = as_matrix(np.atleast_2d(sys.D), "D")
         if np.any(D != 0):
@@ -395,6 +404,11 @@ class Plant:
         if d == 1:
             return Plant(self.A, self.B, self.C, 1, dt=self.dt, name=self.name, description=self.description)
         nz = n + (d - 1) * nu
+        require_memory(
+            augmented_bytes(n, nu, d),
+            f"the augmented realisation of delay d = {d} (dense matrices of dimension n + (d-1) nu = {nz})",
+            "Its closed loop and poles need a smaller delay; simulation and the law do not use it.",
+        )
         Az = np.zeros((nz, nz))
         Az[:n, :n] = self.A
         Az[:n, n + (d - 2) * nu :] = self.B

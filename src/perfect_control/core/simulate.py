@@ -27,7 +27,8 @@ from typing import Any, Protocol
 import numpy as np
 
 from .._validation import as_positive_int, as_real_array, as_vector
-from ..errors import DimensionError, InvalidTypeError, NonFiniteError
+from ..errors import DimensionError, InvalidTypeError, NonFiniteError, PerfectControlError
+from ._budget import require_memory, trajectory_bytes
 from ._step_inputs import is_exact_finite
 from .plant import Plant, as_plant
 
@@ -39,6 +40,7 @@ __all__ = [
     "simulate",
     "BatchTrajectory",
     "simulate_batch",
+    "check_run_size",
 ]
 
 
@@ -190,6 +192,24 @@ def _disturbance_function(disturbance, plant: Plant, steps: int) -> Callable[[in
     return lambda k: arr[k]
 
 
+def check_run_size(plant: Plant, steps: int, batch: int = 1, runs: int = 1) -> None:
+    """Refuse a run whose trajectories (``runs`` of them, each of ``batch`` initial states) would not fit in memory.
+
+    Raises
+    ------
+    InvalidParameterError
+        The estimate (``(steps + 1) (n + 2 nu + ny)`` floats per run) is over the memory limit.
+    """
+    n, nu, ny = plant.n, plant.nu, plant.ny
+
+    def what() -> str:
+        many = f", {batch} initial states" if batch > 1 else (f", {runs} runs" if runs > 1 else "")
+        return f"steps = {steps} ({steps + 1} rows of n + nu + ny = {n + nu + ny} numbers{many})"
+
+    nbytes = runs * trajectory_bytes(n, nu, ny, steps, plant.delay, batch)
+    require_memory(nbytes, what, "Simulate fewer steps, or split the run into shorter ones.")
+
+
 def simulate(
     plant: Plant,
     controller: Any,
@@ -292,6 +312,7 @@ def _previewed(reference: Callable[[int], np.ndarray], P: int):
     return row, lambda k: np.array([row(k + i) for i in range(P)])
 
 
+@np.errstate(over="ignore", invalid="ignore")  # a run that overflows is reported with its step, not warned about
 def _closed_loop(
     plant: Plant,
     controller: Any,
@@ -313,6 +334,7 @@ def _closed_loop(
     """
     steps = as_positive_int(steps, "steps")
     d, n, nu = plant.delay, plant.n, plant.nu
+    check_run_size(plant, steps)
     x = plant.check_state(x0)
     history = np.array(plant.check_history(u_history, "u_history"))
     reference = _reference_function(y_ref, plant, steps)
@@ -333,7 +355,12 @@ def _closed_loop(
     for k in range(steps):
         refs[k] = reference(k)
         u_past = inputs[k : k + d - 1][::-1]  # u(k-1), ..., u(k-d+1)
-        u = controller.control(xs[k], u_past, ahead(k + d))
+        try:
+            u = controller.control(xs[k], u_past, ahead(k + d))
+        except PerfectControlError as exc:  # refused x(k): say that the loop diverged, and where
+            if not np.isfinite(xs[k]).all():
+                raise _diverged(xs, k, controller) from exc
+            raise
         if check_u and not is_exact_finite(u, u_shape):  # the cheap check, else the full one
             u = _checked_input(u, k, controller, nu)
         us[k] = u
@@ -344,6 +371,8 @@ def _closed_loop(
             x_next = x_next + wk
         xs[k + 1] = x_next
     refs[steps] = reference(steps)
+    if not np.isfinite(xs).all():  # a controller that accepted a non-finite state
+        raise _diverged(xs, int(np.flatnonzero(~np.isfinite(xs).all(axis=1))[0]), controller)
     ys = xs @ plant.C.T
     for a in (xs, us, ys, refs, history):
         a.setflags(write=False)
@@ -441,12 +470,29 @@ def _disturbed_loop(plant: Plant, controller, x0, steps, y_ref, u_history, distu
     return Trajectory(x=xs, u=us, y=ys, y_ref=refs, u_history=history, delay=d, dt=plant.dt, y_measured=measured)
 
 
+def _label(controller: Any) -> str:
+    """The class name of a controller for messages; a wrapper that sets ``__wrapped__`` names what it wraps."""
+    inner = getattr(controller, "__wrapped__", None)
+    return type(controller if inner is None else inner).__name__
+
+
 def _checked_input(u, k: int, controller: Any, nu: int) -> np.ndarray:
     """A controller's answer at step k as a finite input vector of length nu, or the package's error naming both."""
     try:
         return as_vector(u, f"the controller's u({k})", nu)
     except (DimensionError, NonFiniteError, InvalidTypeError) as exc:
-        raise type(exc)(f"{exc} The controller {type(controller).__name__} returned it at step {k}.") from None
+        raise type(exc)(f"{exc} The controller {_label(controller)} returned it at step {k}.") from None
+
+
+def _diverged(xs: np.ndarray, k: int, controller: Any) -> NonFiniteError:
+    """The error of a run whose state ``x(k)`` (k >= 1: x0 is checked) overflowed to inf or NaN."""
+    i = int(np.flatnonzero(~np.isfinite(xs[k]))[0])
+    return NonFiniteError(
+        f"the closed loop diverged: the state became non-finite at step {k}, x({k})[{i}] = {xs[k, i]} "
+        f"(max |x({k - 1})| = {np.abs(xs[k - 1]).max():.3g}) under the controller {_label(controller)}. "
+        "The loop is unstable or its numbers outgrew floating point: simulate fewer steps, or check the "
+        "closed-loop poles (diagnose)."
+    )
 
 
 @dataclass(frozen=True)
@@ -502,6 +548,7 @@ def simulate_batch(plant: Plant, law: Any, x0s, steps: int, y_ref=None, u_histor
     X0 = as_real_array(x0s, "x0s")
     if X0.ndim != 2 or X0.shape[1] != n or X0.shape[0] == 0:
         raise DimensionError(f"x0s must have shape (batch, n) = (batch >= 1, {n}), got {X0.shape}.")
+    check_run_size(plant, steps, batch=X0.shape[0])
     if not np.isfinite(X0).all():
         raise NonFiniteError("x0s must be finite; it holds NaN or inf.")
     batch = X0.shape[0]

@@ -62,6 +62,7 @@ from typing import Any
 import numpy as np
 
 from .._validation import as_positive_int, as_preview, as_solver_options
+from ..core._budget import mpc_bytes, require_memory
 from ..core.inverses import numerical_rank
 from ..core.plant import Plant, as_plant
 from ..errors import InfeasibleError, InvalidParameterError, SolverError
@@ -79,6 +80,7 @@ from .problem import (
     mpc_weights,
     sparse_qp,
 )
+from .settings import describe_weight
 
 __all__ = ["MPC", "MPCPlan", "choose_formulation"]
 
@@ -351,6 +353,13 @@ class MPC:
             output_constraints=output_constraints,
             soft_weight=soft_weight,
         )
+        two_stage = self.bounds.output_constraints == "soft" and self.bounds.bounded_outputs.size
+        require_memory(
+            mpc_bytes(plant.n, plant.nu, plant.ny, plant.delay, N, 2 if two_stage else 1),
+            f"horizon N = {N} (QPs of N nu = {N * plant.nu} inputs, N n = {N * plant.n} states, "
+            f"a dense Hessian of (N nu)^2 = {(N * plant.nu) ** 2} entries)",
+            "Use a shorter horizon.",
+        )
         self._prediction: PredictionModel | None = None
         self._check_unique_minimiser()
         w, b = self.weights, self.bounds
@@ -577,19 +586,10 @@ class MPC:
 
     def __repr__(self) -> str:
         w = self.weights
-        terminal = _weight_text(w.Q_N) if w.Q_N is not None else ("'lqr'" if w.P_N is not None else "Q")
+        terminal = describe_weight(w.Q_N) if w.Q_N is not None else ("'lqr'" if w.P_N is not None else "Q")
         return (
-            f"MPC({self.plant!r}, horizon={self.horizon}, Q={_weight_text(w.Q)}, R={_weight_text(w.R)}, "
-            f"R_delta={_weight_text(w.R_delta)}, terminal_weight={terminal}, formulation={self.formulation!r}, "
+            f"MPC({self.plant!r}, horizon={self.horizon}, Q={describe_weight(w.Q)}, R={describe_weight(w.R)}, "
+            f"R_delta={describe_weight(w.R_delta)}, terminal_weight={terminal}, formulation={self.formulation!r}, "
             f"solver={self.solver_name!r})"
         )
 
-
-def _weight_text(W: np.ndarray) -> str:
-    """``"0.1 I"``, ``"diag[1, 2]"`` or ``"matrix (n x n)"``: a weight in a few characters."""
-    d = np.diag(W)
-    if np.count_nonzero(W - np.diag(d)) == 0:
-        if np.all(d == d[0]):
-            return "0" if d[0] == 0 else f"{d[0]:g} I"
-        return "diag[" + ", ".join(f"{v:g}" for v in d) + "]"
-    return f"matrix ({W.shape[0]}x{W.shape[1]})"

@@ -28,6 +28,7 @@ __all__ = [
     "lqr_terminal_weight",
     "OUTPUT_CONSTRAINT_KINDS",
     "TERMINAL_WEIGHTS",
+    "describe_weight",
 ]
 
 #: How output bounds are imposed: with slack variables, or as hard rows.
@@ -218,3 +219,13 @@ def mpc_bounds(
         output_constraints=output_constraints,
         soft_weight=_soft_weight(soft_weight),
     )
+
+
+def describe_weight(W: np.ndarray) -> str:
+    """``"0.1 I"``, ``"diag[1, 2]"`` or ``"matrix (n x n)"``: a weight in a few characters."""
+    d = np.diag(W)
+    if np.count_nonzero(W - np.diag(d)) == 0:
+        if np.all(d == d[0]):
+            return "0" if d[0] == 0 else f"{d[0]:g} I"
+        return "diag[" + ", ".join(f"{v:g}" for v in d) + "]"
+    return f"matrix ({W.shape[0]}x{W.shape[1]})"

@@ -24,13 +24,13 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 import time
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
 from ...errors import InvalidParameterError
+from ...io.atomic import atomic_write
 
 __all__ = ["COLUMNS", "RUN_COLUMNS", "FORMATS", "write_part", "read_results", "done_cells", "part_files",
            "atomic_write_bytes", "default_format"]
@@ -76,25 +76,10 @@ def default_format() -> str:
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> Path:
-    """Write ``data`` to ``path`` through a temporary file in the same folder and :func:`os.replace`.
-
-    (A small local helper; the package's I/O layer gets a shared one.)
-    """
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-    return path
+    """Write ``data`` to ``path`` whole or not at all (:func:`perfect_control.io.atomic.atomic_write`)."""
+    with atomic_write(path, "wb") as fh:
+        fh.write(data)
+    return Path(path)
 
 
 def _typed(rows: Iterable[Mapping[str, Any]]) -> dict[str, list]:
