@@ -338,9 +338,9 @@ class Plant:
         H = np.hstack([self.C @ powers[p] @ self.B for p in range(1, d)]) if d > 1 else np.zeros((self.ny, 0))
         return read_only(Phi), read_only(H)
 
-    def check_state(self, x) -> np.ndarray:
+    def check_state(self, x, name: str = "x") -> np.ndarray:
         """Validate a state vector (length n, finite) and return it as floats."""
-        return as_vector(x, "x", self.n)
+        return as_vector(x, name, self.n)
 
     def check_input(self, u, name: str = "u") -> np.ndarray:
         """Validate an input vector (length nu, finite) and return it as floats."""

@@ -335,7 +335,7 @@ def _closed_loop(
     steps = as_positive_int(steps, "steps")
     d, n, nu = plant.delay, plant.n, plant.nu
     check_run_size(plant, steps)
-    x = plant.check_state(x0)
+    x = plant.check_state(x0, "x0")
     history = np.array(plant.check_history(u_history, "u_history"))
     reference = _reference_function(y_ref, plant, steps)
     w = _disturbance_function(disturbance, plant, steps)
@@ -418,7 +418,7 @@ def _disturbed_loop(plant: Plant, controller, x0, steps, y_ref, u_history, distu
     """
     steps = as_positive_int(steps, "steps")
     d, n, nu, ny = plant.delay, plant.n, plant.nu, plant.ny
-    x = plant.check_state(x0)
+    x = plant.check_state(x0, "x0")
     history = np.array(plant.check_history(u_history, "u_history"))
     reference = _reference_function(y_ref, plant, steps)
     ahead = reference
