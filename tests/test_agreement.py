@@ -319,7 +319,8 @@ def test_report_prints_and_saves(tmp_path):
     text = str(report)
     assert "paper-c" in text and "not minimum-norm" in text and "rejected" in text and "run max|dy|" in text
     md = report.to_markdown()
-    table = [line for line in md.splitlines() if line.startswith("|")]
+    first = next(block for block in md.split("\n\n") if block.startswith("|"))  # the agreement table
+    table = [line for line in first.splitlines() if line.startswith("|")]
     assert len(table) == 2 + len(report) and table[1].startswith("|---")
     assert "max\\|du\\|" in table[0]  # pipes inside cells are escaped
     path = report.to_csv(tmp_path / "sub" / "agreement.csv")

@@ -112,11 +112,13 @@ def test_agreement_figure_marks_bars_over_tolerance_and_failures():
     (ax,) = fig.axes
     bars = ax.patches
     assert len(bars) == 8  # u and y bar for each of four controllers
-    red = [b for b in bars if np.allclose(b.get_facecolor(), matplotlib.colors.to_rgba("C3"))]
+    red = [b for b in bars if np.allclose(b.get_edgecolor(), matplotlib.colors.to_rgba("C3"))]
     assert len(red) == 2  # mpc:20 is past the tolerance in u and y; exact zeros are drawn, at the floor
+    faces = {matplotlib.colors.to_hex(b.get_facecolor()) for b in bars[:3]}  # the u bars of the answered ones
+    assert len(faces) == 3  # one colour per controller
     assert ax.get_xscale() == "log"
     texts = [t.get_text().strip() for t in ax.texts]
-    assert texts.count("failed") == 2 and "2.0e-01" in texts
+    assert texts.count("failed") == 2 and "2.0e-01 > tol" in texts
     with pytest.raises(DimensionError, match="one u_error"):
         plot_agreement(["a", "b"], [1.0])
 

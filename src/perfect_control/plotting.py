@@ -4,6 +4,9 @@
   states, inputs as zero-order-hold steps, outputs with their reference.
 - :func:`plot_comparison`: several controllers' runs overlaid, with a panel of
   their differences from a baseline (the law) on a log scale.
+- :func:`plot_channels`: several controllers' runs, one panel per output and
+  per input channel, the reference and the bounds drawn, one colour and line
+  style per controller, the legend in a panel of its own.
 - :func:`plot_agreement`: per controller, the largest Euclidean deviation of
   ``u`` and ``y`` from the law, against a tolerance (the solver-agreement figure).
 
@@ -23,10 +26,30 @@ import numpy as np
 from .core.simulate import Trajectory
 from .errors import DimensionError, InvalidParameterError
 
-__all__ = ["plot_trajectory", "plot_comparison", "plot_agreement", "save_figure", "FIGURE_FORMATS"]
+__all__ = [
+    "plot_trajectory",
+    "plot_comparison",
+    "plot_channels",
+    "plot_agreement",
+    "controller_style",
+    "save_figure",
+    "FIGURE_FORMATS",
+]
 
 #: Differences below this are drawn at this value on the log-scale panels (an exact zero has no logarithm).
 DIFFERENCE_FLOOR = 1e-18
+
+#: Colours of controllers, in order: matplotlib's cycle without red (kept for "past tolerance") and grey.
+CONTROLLER_COLOURS = ("C0", "C1", "C2", "C4", "C5", "C6", "C8", "C9")
+#: Line styles of controllers, cycled with a different period from the colours, so no two look alike.
+CONTROLLER_LINESTYLES = ("-", "--", "-.", ":", (0, (5, 1, 1, 1, 1, 1)), (0, (8, 2)), (0, (1, 1)))
+#: The edge colour of a bar past its tolerance.
+OVER_TOLERANCE_EDGE = "C3"
+
+
+def controller_style(i: int) -> tuple[str, object]:
+    """``(colour, linestyle)`` of the i-th controller of a figure: each pair differs from the others (i < 56)."""
+    return CONTROLLER_COLOURS[i % len(CONTROLLER_COLOURS)], CONTROLLER_LINESTYLES[i % len(CONTROLLER_LINESTYLES)]
 
 
 def _pyplot():
@@ -249,6 +272,102 @@ def plot_comparison(
     return fig
 
 
+def _bound_lines(ax, bounds: Mapping | None, low: str, high: str, i: int) -> None:
+    for key in (low, high):
+        value = None if bounds is None else bounds.get(key)
+        if value is None:
+            continue
+        v = np.ravel(np.asarray(value, dtype=float))
+        v = v[i] if v.size > 1 else v[0]
+        if np.isfinite(v):
+            ax.axhline(v, color="0.25", lw=1.0, ls=(0, (2, 2)), zorder=1)
+
+
+def plot_channels(
+    runs: Mapping[str, Trajectory],
+    title: str | None = None,
+    bounds: Mapping | None = None,
+    fig=None,
+):
+    """Several controllers' runs, one panel per output and per input channel.
+
+    Left column: ``y_i(k)`` with the reference ``y_ref,i(k)`` (thin black,
+    solid). Right column: ``u_j(k)`` as zero-order-hold steps. Each controller
+    keeps one colour and one line style in every panel
+    (:func:`controller_style`), so the runs stay apart in print and for
+    colour-blind readers. Given ``bounds`` (``u_min``, ``u_max``, ``y_min``,
+    ``y_max``: scalars or vectors) are drawn as dark dashed lines, whether or
+    not a controller enforces them. The dotted vertical line marks ``k = d``.
+    The legend sits in a panel of its own below the channels, covering no data.
+
+    Parameters
+    ----------
+    runs:
+        ``{name: Trajectory}``, all of one plant and length.
+    title:
+        Figure title.
+    bounds:
+        The bounds to draw, or ``None``.
+    fig:
+        A matplotlib figure to draw into (cleared first); a new one if None.
+
+    Returns
+    -------
+    matplotlib.figure.Figure with ``2 max(ny, nu)`` channel axes (unused ones
+    hidden) and one legend axes, the last of ``fig.axes``.
+    """
+    _check_runs(runs, None)
+    first = next(iter(runs.values()))
+    ny, nu = first.y.shape[1], first.u.shape[1]
+    rows = max(ny, nu)
+    legend_rows = 1 + (len(runs) + 1) // 4
+    if fig is None:
+        fig = _pyplot().figure(figsize=(11.0, 2.0 * rows + 0.45 * legend_rows + 0.8))
+    else:
+        fig.clear()
+    grid = fig.add_gridspec(rows + 1, 2, height_ratios=[1.0] * rows + [0.22 * legend_rows + 0.1])
+    axes_y = [fig.add_subplot(grid[i, 0]) for i in range(rows)]
+    axes_u = [fig.add_subplot(grid[i, 1], sharex=axes_y[0]) for i in range(rows)]
+    legend_ax = fig.add_subplot(grid[rows, :])
+    legend_ax.axis("off")
+    scale, axis_name = _time_scale(first)
+    handles = []
+    for index, (name, traj) in enumerate(runs.items()):
+        colour, ls = controller_style(index)
+        style = dict(color=colour, ls=ls, lw=1.5)
+        for i in range(ny):
+            (line,) = axes_y[i].plot(traj.time * scale, traj.y[:, i], **style)
+        ku, us = _steps_of(traj.u)
+        for j in range(nu):
+            axes_u[j].step(ku * scale, us[:, j], where="post", **style)
+        line.set_label(name)
+        handles.append(line)
+    for i in range(ny):
+        (ref,) = axes_y[i].plot(first.time * scale, first.y_ref[:, i], color="k", lw=0.9, zorder=0, label="y_ref")
+        _bound_lines(axes_y[i], bounds, "y_min", "y_max", i)
+        _finish(axes_y[i], f"$y_{{{i + 1}}}$", legend=False)
+        _mark_delay(axes_y[i], first.delay * scale)
+    handles.append(ref)
+    for j in range(nu):
+        _bound_lines(axes_u[j], bounds, "u_min", "u_max", j)
+        _finish(axes_u[j], f"$u_{{{j + 1}}}$", legend=False)
+        _mark_delay(axes_u[j], first.delay * scale)
+    for ax in axes_y[ny:] + axes_u[nu:]:
+        ax.set_visible(False)
+    axes_y[ny - 1].set_xlabel(axis_name)
+    axes_u[nu - 1].set_xlabel(axis_name)
+    if bounds and any(bounds.get(k) is not None for k in ("u_min", "u_max", "y_min", "y_max")):
+        (b,) = legend_ax.plot([], [], color="0.25", lw=1.0, ls=(0, (2, 2)), label="bound given")
+        handles.append(b)
+    (dl,) = legend_ax.plot([], [], color="0.55", lw=0.9, ls=":", label=f"k = d = {first.delay}")
+    handles.append(dl)
+    legend_ax.legend(handles=handles, loc="center", ncol=min(4, len(handles)), fontsize="small", frameon=False)
+    if title:
+        fig.suptitle(title, fontsize="medium")
+    fig.tight_layout()
+    return fig
+
+
 def plot_agreement(
     names: Sequence[str],
     u_error: Sequence[float],
@@ -257,12 +376,15 @@ def plot_agreement(
     title: str | None = None,
     fig=None,
     ax=None,
+    colours: Sequence[str] | None = None,
 ):
     """Solver agreement: per controller, the largest deviation from the law on a log scale.
 
     Horizontal bars of ``max_k ||u(k) - u_law(k)||_2`` (and, when given,
-    ``max_k ||y(k) - y_law(k)||_2`` beside them), with the tolerance each
-    was held to as a tick; a bar past its tolerance is drawn red. Exact zeros
+    ``max_k ||y(k) - y_law(k)||_2`` beside them, hatched), with the tolerance
+    each was held to as a tick. Every controller has its own colour
+    (:func:`controller_style`, also on its name); a bar past its tolerance
+    has a thick red edge and says ``> tol``. Exact zeros
     are drawn at :data:`DIFFERENCE_FLOOR`; NaN (a controller that failed) is
     a grey stub labelled "failed". The norms are Euclidean, as in
     :class:`~perfect_control.analysis.agreement.AgreementRow` (``max_du``, ``max_dy``),
@@ -281,6 +403,9 @@ def plot_agreement(
         As in :func:`plot_trajectory`.
     ax:
         One matplotlib Axes to draw into instead.
+    colours:
+        One matplotlib colour per name (to match another figure's); default
+        :func:`controller_style` in order.
 
     Returns
     -------
@@ -301,24 +426,43 @@ def plot_agreement(
     fig, (ax,) = _figure_and_axes(fig, ax, 1, (7.0, 1.8 + 0.55 * m))
     pos = np.arange(m)[::-1].astype(float)
     height = 0.38 if dy is not None else 0.7
-    series = [("max ‖u − u_law‖₂", du, 0.0 if dy is None else height / 2, "C0")]
+    colours = [controller_style(i)[0] for i in range(m)] if colours is None else [str(c) for c in colours]
+    if len(colours) != m:
+        raise DimensionError(f"plot_agreement needs one colour per name: {m} names, {len(colours)} colours.")
+    series = [("max ‖u − u_law‖₂ (plain)", du, 0.0 if dy is None else height / 2, "")]
     if dy is not None:
-        series.append(("max ‖y − y_law‖₂", dy, -height / 2, "C2"))
-    for label, values, offset, colour in series:
+        series.append(("max ‖y − y_law‖₂ (hatched)", dy, -height / 2, "///"))
+    base = DIFFERENCE_FLOOR / 10  # bars start here: a log axis has no zero
+    for _, values, offset, hatch in series:
         shown = np.where(np.isnan(values), DIFFERENCE_FLOOR, np.maximum(values, DIFFERENCE_FLOOR))
         over = np.zeros(m, dtype=bool) if tol is None else values > tol
-        colours = ["0.75" if np.isnan(v) else "C3" if o else colour for v, o in zip(values, over)]
-        base = DIFFERENCE_FLOOR / 10  # bars start here: a log axis has no zero
-        ax.barh(pos + offset, shown - base, height=height, color=colours, label=label, left=base)
-        for p, v, x in zip(pos + offset, values, shown):
-            ax.text(x, p, " failed" if np.isnan(v) else f" {v:.1e}", va="center", fontsize="x-small")
+        faces = ["0.75" if np.isnan(v) else c for v, c in zip(values, colours)]
+        edges = [OVER_TOLERANCE_EDGE if o else "0.2" for o in over]
+        ax.barh(
+            pos + offset, shown - base, height=height, color=faces, edgecolor=edges, hatch=hatch, left=base,
+            linewidth=[2.2 if o else 0.6 for o in over],
+        )  # fmt: skip
+        for p, v, x, o in zip(pos + offset, values, shown, over):
+            text = " failed" if np.isnan(v) else f" {v:.1e}" + (" > tol" if o else "")
+            ax.text(x, p, text, va="center", fontsize="x-small", color=OVER_TOLERANCE_EDGE if o else "k")
+    from matplotlib.patches import Patch
+
+    handles = [Patch(facecolor="white", edgecolor="0.2", hatch=h, label=lab) for lab, _, _, h in series]
     if tol is not None:
-        ax.scatter(tol, pos, marker="|", s=600, color="k", zorder=3, label="tolerance")
+        ax.scatter(tol, pos, marker="|", s=600, color="k", zorder=3)
+        handles.append(ax.scatter([], [], marker="|", s=200, color="k", label="tolerance"))
+        handles.append(Patch(facecolor="white", edgecolor=OVER_TOLERANCE_EDGE, linewidth=2.2, label="past tolerance"))
     ax.set_xscale("log")
+    finite = [v for _, values, _, _ in series for v in values if np.isfinite(v)]
+    ax.set_xlim(base, max([DIFFERENCE_FLOOR, *finite]) * 1e3)  # room for the value labels
     ax.set_yticks(pos, names)
     ax.set_xlabel("largest Euclidean deviation from the closed-form law over the run")
     ax.grid(True, axis="x", alpha=0.3)
-    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.32 if m < 4 else -0.2), ncol=3, fontsize="small")
+    ax.legend(
+        handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.32 if m < 4 else -0.2), ncol=2, fontsize="small"
+    )
+    for tick, colour in zip(ax.get_yticklabels(), colours):
+        tick.set_color(colour)
     if title:
         ax.set_title(title, fontsize="medium")
     if own_axes:

@@ -83,8 +83,9 @@ from ..core._step_inputs import is_exact_finite
 from ..core.inverses import numerical_rank, pinv, singular_values
 from ..core.law import PerfectControl
 from ..core.plant import Plant, as_plant
-from ..core.simulate import _closed_loop
+from ..core.simulate import _closed_loop, preview_length
 from ..errors import InvalidParameterError, InvalidTypeError, PerfectControlError, SolverError
+from .closed_loop import closed_loop_metrics, controller_settings, given_bounds, honoured_bounds, settling_band
 from .report import AgreementReport, AgreementRow
 from .verdicts import (
     AGREES,
@@ -165,9 +166,11 @@ class _Probe:
     vector, it remembers the error and raises :class:`_Stopped`.
     """
 
-    def __init__(self, plant: Plant, controller: Any) -> None:
+    def __init__(self, plant: Plant, controller: Any, preview: bool = False) -> None:
         self.plant = plant
         self.controller = controller
+        #: The reference preview the closed loop hands on (0: y_ref(k+d) only); questions keep its first row.
+        self.preview = preview_length(controller) if preview else 0
         self.questions: list[_Question] = []
         self.answers: list[np.ndarray] = []
         self.times: list[float] = []
@@ -178,10 +181,15 @@ class _Probe:
 
     def control(self, x, u_past, y_ref) -> np.ndarray:
         plant = self.plant
-        q = _Question(np.array(x), np.array(u_past), np.zeros(plant.ny) if y_ref is None else np.array(y_ref))
+        ahead = None if y_ref is None else np.array(y_ref)
+        if ahead is not None and ahead.ndim == 2:  # a preview (P, ny): the question is its first row
+            q = _Question(np.array(x), np.array(u_past), ahead[0].copy())
+        else:
+            q = _Question(np.array(x), np.array(u_past), np.zeros(plant.ny) if ahead is None else ahead)
+            ahead = q.y_ref
         t0 = time.perf_counter()
         try:
-            u = self.controller.control(q.x.copy(), q.u_past.copy(), q.y_ref.copy())
+            u = self.controller.control(q.x.copy(), q.u_past.copy(), ahead.copy())
             elapsed = time.perf_counter() - t0
         except SolverError as exc:
             self._stop(exc, REJECTED)
@@ -369,7 +377,7 @@ def _reference_failed(ref_name: str, probe: _Probe, where: str) -> SolverError:
     )
 
 
-def _report(plant, ref_name, mode, steps, geo, tolerance, ref_time, rows) -> AgreementReport:
+def _report(plant, ref_name, mode, steps, geo, tolerance, ref_time, rows, **closed_loop) -> AgreementReport:
     return AgreementReport(
         plant=plant.name or repr(plant),
         reference=ref_name,
@@ -380,6 +388,7 @@ def _report(plant, ref_name, mode, steps, geo, tolerance, ref_time, rows) -> Agr
         tolerance=tolerance,
         reference_time_per_step=ref_time,
         rows=tuple(rows),
+        **closed_loop,
     )
 
 
@@ -466,6 +475,10 @@ def compare_runs(
     reference=None,
     tolerance: AgreementTolerance | None = None,
     rank_tol: float | None = None,
+    bounds: Mapping[str, Any] | None = None,
+    cost_weights: Mapping[str, Any] | None = None,
+    band: float | None = None,
+    preview: bool = True,
 ) -> AgreementReport:
     """Compare controllers over a whole closed-loop run from ``x0``.
 
@@ -482,29 +495,74 @@ def compare_runs(
         run's deviation from the reference's run is reported in
         ``run_max_du`` / ``run_max_dy``. ``"along"``: every controller
         answers the questions of the reference's own run.
+    bounds:
+        ``{"u_min": ..., "y_max": ...}`` (names of
+        :data:`~perfect_control.analysis.closed_loop.BOUND_NAMES`): the bounds
+        every run's violations are measured against, whether or not the
+        controller enforces them (the report says which ignore which).
+    cost_weights:
+        ``{"Q": ..., "R": ..., "R_delta": ...}``, the weights of the closed-loop
+        cost ``J`` counted from ``k = d``; default ``Q = I``, ``R = R_delta = 0``.
+    band:
+        The absolute settling band; default
+        :func:`~perfect_control.analysis.closed_loop.settling_band` of the reference's run.
+    preview:
+        As in :func:`~perfect_control.core.simulate`: in its own closed loop a
+        controller with a ``preview`` attribute (MPC) is handed the reference
+        preview ``y_ref(k+d), ..., y_ref(k+d+P-1)``; the one-step questions
+        (and the reference asked at its states) keep ``y_ref(k+d)``.
 
     Returns
     -------
     AgreementReport
         A controller that raises is recorded as rejected or failed at that
-        step; in closed-loop mode its run ends there.
+        step; in closed-loop mode its run ends there. In closed-loop mode
+        ``report.closed_loop`` holds the
+        :class:`~perfect_control.analysis.closed_loop.ClosedLoopMetrics` of the
+        reference's run and of every run that completed (see
+        :mod:`perfect_control.analysis.closed_loop`).
     """
     if mode not in ("along", "closed-loop"):
         raise InvalidParameterError(f"mode must be 'closed-loop' or 'along', got {mode!r}.")
     ref_name, ref, others, tolerance = _check_inputs(plant, controllers, reference, tolerance)
     steps = as_positive_int(steps, "steps")
     geo = _Geometry(plant, rank_tol)
-    ref_probe = _Probe(plant, ref)
+    ref_probe = _Probe(plant, ref, preview)
     try:
-        ref_run = _closed_loop(plant, ref_probe, x0, steps, y_ref, u_history, None, check_u=False)
+        ref_run = _closed_loop(
+            plant, ref_probe, x0, steps, y_ref, u_history, None, check_u=False, preview=ref_probe.preview
+        )
     except _Stopped:
         raise _reference_failed(
             ref_name, ref_probe, f"at step {len(ref_probe.answers)} of its own run"
         ) from ref_probe.error
     ref_time = float(np.mean(ref_probe.times))
+    weights = dict(cost_weights or {})
+    unknown = set(weights) - {"Q", "R", "R_delta"}
+    if unknown:
+        raise InvalidParameterError(f"cost_weights takes Q, R and R_delta, got {sorted(unknown)}.")
+    given = given_bounds(dict(bounds or {}))
+    band = settling_band(ref_run) if band is None else band
+
+    def measure(name, controller, traj, times):
+        settings = controller_settings(controller)
+        honoured = honoured_bounds(settings)
+        return closed_loop_metrics(
+            traj,
+            plant,
+            name=name,
+            **weights,
+            bounds=dict(bounds or {}),
+            band=band,
+            time_per_step=float(np.mean(times)) if times else float("nan"),
+            settings=settings,
+            ignored_bounds=tuple(b for b in given if b not in honoured),
+        )
+
+    metrics = [measure(ref_name, ref, ref_run, ref_probe.times)] if mode == "closed-loop" else []
     rows = []
     for name, c in others.items():
-        probe = _Probe(plant, c)
+        probe = _Probe(plant, c, preview and mode == "closed-loop")
         if mode == "along":
             _answer_all(probe, ref_probe.questions)
             u_ref = np.array(ref_probe.answers[: len(probe.answers)])
@@ -512,7 +570,7 @@ def compare_runs(
             continue
         run = None
         try:
-            run = _closed_loop(plant, probe, x0, steps, y_ref, u_history, None, check_u=False)
+            run = _closed_loop(plant, probe, x0, steps, y_ref, u_history, None, check_u=False, preview=probe.preview)
         except _Stopped:
             pass
         k = len(probe.answers)
@@ -526,4 +584,8 @@ def compare_runs(
         else:
             u_ref, deviation = np.zeros((0, plant.nu)), (float("nan"), float("nan"))
         rows.append(_row(name, plant, geo, probe, u_ref, tolerance, deviation))
-    return _report(plant, ref_name, mode, steps, geo, tolerance, ref_time, rows)
+        if run is not None:
+            metrics.append(measure(name, c, run, probe.times))
+    return _report(
+        plant, ref_name, mode, steps, geo, tolerance, ref_time, rows, closed_loop=tuple(metrics), cost_weights=weights
+    )

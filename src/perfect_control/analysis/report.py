@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from ..tables import format_number, format_seconds, format_table, markdown_table, write_csv
+from .closed_loop import ClosedLoopMetrics, metrics_legend, metrics_table, settings_text
 from .verdicts import FAILED, REJECTED, AgreementTolerance
 
 __all__ = ["AgreementRow", "AgreementReport"]
@@ -157,6 +158,14 @@ class AgreementReport:
         Mean wall time of one ``control`` call of the reference, seconds.
     rows:
         One row per controller, in the order given.
+    closed_loop:
+        ``mode="closed-loop"``: the
+        :class:`~perfect_control.analysis.closed_loop.ClosedLoopMetrics` of the
+        reference's run first, then of every controller whose run completed
+        (empty otherwise).
+    cost_weights:
+        The weights ``Q``, ``R``, ``R_delta`` of the closed-loop cost as given
+        (absent: ``Q = I``, ``R = R_delta = 0``).
     """
 
     plant: str
@@ -168,6 +177,26 @@ class AgreementReport:
     tolerance: AgreementTolerance
     reference_time_per_step: float
     rows: tuple[AgreementRow, ...] = field(default_factory=tuple)
+    closed_loop: tuple[ClosedLoopMetrics, ...] = field(default_factory=tuple)
+    cost_weights: dict[str, Any] = field(default_factory=dict)
+
+    def metrics(self, name: str) -> ClosedLoopMetrics:
+        """The closed-loop metrics of the run of controller ``name`` (the reference's too)."""
+        for m in self.closed_loop:
+            if m.controller == name:
+                return m
+        names = [m.controller for m in self.closed_loop]
+        raise KeyError(f"no closed-loop run of {name!r} in this report; it has {names}.")
+
+    def closed_loop_text(self) -> list[str]:
+        """The closed-loop table, its legend and each controller's settings, as lines (empty without runs)."""
+        if not self.closed_loop:
+            return []
+        lines = ["closed loop (every run from the same x0 and reference):"]
+        lines.append(format_table(*metrics_table(self.closed_loop)))
+        lines += metrics_legend(self.closed_loop, self.cost_weights)
+        lines += [f"settings of {m.controller}: {settings_text(m.settings)}" for m in self.closed_loop]
+        return lines
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -221,6 +250,8 @@ class AgreementReport:
 
     def __str__(self) -> str:
         lines = [self.header(), format_table(*self._table_cells()), *self.legend()]
+        if self.closed_loop:
+            lines += ["", *self.closed_loop_text()]
         notes = self._notes()
         if notes:
             lines.append("notes:")
@@ -231,6 +262,11 @@ class AgreementReport:
         """A Markdown section: the header as text, the table, the notes of rejected/failed rows."""
         lines = [line + "  " for line in self.header().splitlines()]
         lines += ["", markdown_table(*self._table_cells()), "", *(f"- {line}" for line in self.legend())]
+        if self.closed_loop:
+            lines += ["", "Closed loop (every run from the same x0 and reference):", ""]
+            lines += [markdown_table(*metrics_table(self.closed_loop)), ""]
+            lines += [f"- {line}" for line in metrics_legend(self.closed_loop, self.cost_weights)]
+            lines += [f"- settings of {m.controller}: {settings_text(m.settings)}" for m in self.closed_loop]
         notes = self._notes()
         if notes:
             lines += ["", *(f"- {n}" for n in notes)]
@@ -243,3 +279,15 @@ class AgreementReport:
         """
         headers = ["plant", "reference", "mode", *(f.name for f in fields(AgreementRow))]
         return write_csv(path, headers, [[self.plant, self.reference, self.mode, *astuple(row)] for row in self.rows])
+
+    def closed_loop_to_csv(self, path) -> Path:
+        """Write the closed-loop metrics, one row per run (settings as text, ignored bounds joined by ``;``)."""
+        names = [f.name for f in fields(ClosedLoopMetrics)]
+        body = []
+        for m in self.closed_loop:
+            cells = [getattr(m, n) for n in names]
+            cells[names.index("settings")] = settings_text(m.settings)
+            cells[names.index("ignored_bounds")] = ";".join(m.ignored_bounds)
+            body.append([self.plant, *cells])
+        return write_csv(path, ["plant", *names], body)
+

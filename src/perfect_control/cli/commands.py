@@ -304,8 +304,17 @@ def cmd_compare(args) -> int:
     calls = args.steps * (others + has_law * (1 + (others if args.mode == "closed-loop" else 0)))
     progress = Progress(calls, "compare", enabled=True if args.progress else None)
     wrapped = {name: _Counted(c, progress) for name, c in controllers.items()} if progress.enabled else controllers
+    weights = {k: getattr(args, k) for k in ("R", "R_delta") if getattr(args, k, None) is not None}
     report = compare_runs(
-        plant, wrapped, x0, args.steps, y_ref=y_ref, mode=args.mode, reference="law" if has_law else None
+        plant,
+        wrapped,
+        x0,
+        args.steps,
+        y_ref=y_ref,
+        mode=args.mode,
+        reference="law" if has_law else None,
+        bounds=all_bounds,
+        cost_weights=weights,
     )
     progress.close()
     print(report)
@@ -318,20 +327,25 @@ def cmd_compare(args) -> int:
     for path in out_paths:
         _write_report(report, prepare_parent(path), results, expectations)
         print(f"wrote {path}")
+        if path.suffix.lower() == ".csv" and report.closed_loop:
+            print(f"wrote {report.closed_loop_to_csv(path.with_name(path.stem + '-closed-loop.csv'))}")
     if plot is not None:
         _compare_figure(plant, specs, all_bounds, x0, y_ref, args, plot)
     if plot_agreement is not None:
         _headless()
+        from ..plotting import controller_style, save_figure
         from ..plotting import plot_agreement as draw
-        from ..plotting import save_figure
 
         rows = list(report)
+        order = [s.text for s in specs]  # the order of the runs figure: the law leads when not named
+        order = order if any(s.kind == "law" for s in specs) else ["law", *order]
         fig = draw(
             [r.controller for r in rows],
             [r.max_du if r.answered else float("nan") for r in rows],
             [r.max_dy if r.answered else float("nan") for r in rows],
             tolerance=report.tolerance.u_threshold(max((r.max_u_law for r in rows if r.answered), default=0.0)),
             title=f"{plant.name}: agreement with the law over {args.steps} steps",
+            colours=[controller_style(order.index(r.controller))[0] for r in rows],
         )
         print(f"wrote {save_figure(fig, prepare_parent(plot_agreement))}")
     failed = [name for name, result in results.items() if result == "fail"]
@@ -362,18 +376,21 @@ def _write_report(report, path: Path, results: dict[str, str], expectations) -> 
             "rank_CB": report.rank_CB,
             "sigma_r": report.sigma_r,
             "rows": rows,
+            "cost_weights": report.cost_weights,
+            "closed_loop": [asdict(m) for m in report.closed_loop],
         }
         path.write_text(json.dumps(doc, indent=2, default=float) + "\n", encoding="utf-8")
 
 
 def _compare_figure(plant, specs: list[ControllerSpec], all_bounds, x0, y_ref, args, path: Path) -> None:
-    """Run fresh copies of the controllers in closed loop and draw them overlaid (failures left out, with a note).
+    """Run fresh copies of the controllers in closed loop and draw them, one panel per channel, with the bounds
+    given (failures left out, with a note).
 
     Fresh objects, because controllers such as MPC remember their last input.
     """
     _headless()
     from ..core.simulate import simulate
-    from ..plotting import plot_comparison, save_figure
+    from ..plotting import plot_channels, save_figure
 
     law = ControllerSpec("law", "law")
     runs = {}
@@ -384,7 +401,7 @@ def _compare_figure(plant, specs: list[ControllerSpec], all_bounds, x0, y_ref, a
         except SolverError as exc:
             print(f"note: {spec.text} is not in the figure: {exc}", file=sys.stderr)
     title = f"{plant.name}: {', '.join(runs)}; {describe_reference(y_ref)}"
-    fig = plot_comparison(runs, baseline="law", title=title)
+    fig = plot_channels(runs, title=title, bounds=all_bounds)
     print(f"wrote {save_figure(fig, prepare_parent(path))}")
 
 

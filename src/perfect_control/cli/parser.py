@@ -122,7 +122,9 @@ def _compare_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--out", action="append", metavar="FILE", help="write the table to FILE.csv, .md or .json (repeatable)"
     )
-    p.add_argument("--plot", metavar="FILE", help="the runs overlaid with a difference panel (.png/.pdf/.svg)")
+    p.add_argument(
+        "--plot", metavar="FILE", help="the runs, one panel per output and input, reference and bounds (.png/.pdf/.svg)"
+    )
     p.add_argument(
         "--plot-agreement",
         metavar="FILE",
