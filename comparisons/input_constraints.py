@@ -10,7 +10,8 @@ run in closed loop:
 
 and the unbounded law for reference. Cases: the paper's examples A, B, C with
 y_ref = 0 and with a constant reference, example C with a seeded
-state disturbance, and a seeded slow random plant. Measured: the largest bound
+state disturbance, and a seeded slow random plant; or, with ``--plant FILE``,
+that plant alone. Measured: the largest bound
 violation, the output cost ``sum_{k >= d} ||y - y_ref||^2``, the input energy
 ``sum ||u||^2``, the share of steps with an input at its bound, time per step.
 
@@ -34,7 +35,7 @@ A solver failure of the one-step QP is reported and the run repeated with
 ``--out`` (default ``comparison-output/``). Exit code 0 when every check
 passes, 1 otherwise, 2 on bad input.
 
-Run: ``python comparisons/input_constraints.py [--steps 40] [--out DIR]``.
+Run: ``python comparisons/input_constraints.py [--steps 40] [--plant FILE] [--out DIR]``.
 """
 
 from __future__ import annotations
@@ -50,6 +51,8 @@ import numpy as np
 from perfect_control import PerfectControl, Plant, SolverError, Trajectory, paper_example, simulate
 from perfect_control.analysis.verdicts import Check, check_table, exit_code
 from perfect_control.core.random_plants import random_plant
+from perfect_control.errors import PerfectControlError
+from perfect_control.io.plant_files import load_plant
 from perfect_control.mpc.controller import MPC
 from perfect_control.mpc.relations import closed_loop_cost
 from perfect_control.plotting import save_figure
@@ -99,6 +102,19 @@ class ClippedLaw:
 
     def control(self, x, u_past=None, y_ref=None):
         return np.clip(self.law.control(x, u_past, y_ref), -self.bound, self.bound)
+
+
+def file_case(plant_file: str, steps: int) -> Case:
+    """The plant of a plant file from its x0: the box is the file's ``|u_max|`` when it gives a symmetric
+    one, else half the largest ``|u|`` of the law's own run (so that the bound is active)."""
+    spec = load_plant(plant_file)
+    plant = spec.plant
+    if spec.u_max is not None and spec.u_min is not None and np.allclose(spec.u_min, -spec.u_max):
+        bound = float(np.min(spec.u_max))
+    else:
+        peak = float(np.abs(simulate(plant, PerfectControl(plant), spec.x0, steps).u).max())
+        bound = 0.5 * peak if peak > 0 else 1.0
+    return Case(f"{plant.name}, y_ref = 0", plant, spec.x0, bound)
 
 
 def cases(steps: int) -> list[Case]:
@@ -268,6 +284,12 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="input_constraints", description="Clipped law vs bounded one-step QP vs MPC.")
     p.add_argument("--out", default="comparison-output", help="output folder (default: comparison-output/)")
     p.add_argument("--steps", type=int, default=40, help="closed-loop steps (default: 40)")
+    p.add_argument(
+        "--plant",
+        metavar="FILE",
+        help="run on this plant file alone (.toml/.json/.mat/.npz or a built-in name); the box |u_i| <= b from its "
+        "symmetric u_max, else half the law's largest |u|",
+    )
     return p
 
 
@@ -283,7 +305,12 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     all_runs, checks = [], []
-    for case in cases(args.steps):
+    try:
+        case_list = cases(args.steps) if args.plant is None else [file_case(args.plant, args.steps)]
+    except PerfectControlError as exc:
+        print(f"input_constraints: --plant {args.plant}: {exc}", file=sys.stderr)
+        return 2
+    for case in case_list:
         runs = run_case(case, args.steps)
         all_runs.append((case, runs))
         checks += checks_for(case, runs)

@@ -1,10 +1,12 @@
 """MPC at horizons N = 1..50 against the perfect control law, in closed loop.
 
 On the paper's examples A, B, C (from their initial states, y_ref = 0) and on
-one seeded slow random plant, the law and ``MPC(plant, N, Q=I, R=0.1 I,
-R_delta=0)`` are run for ``--steps`` steps. For every controller the program
-measures the closed-loop cost ``J = sum ||y - y_ref||^2 + 0.1 sum ||u||^2``,
-the output cost from step d on (what the inputs can change), the input energy
+one seeded slow random plant (or on the plant of ``--plant FILE`` alone), the
+law and ``MPC(plant, N, Q=I, R=0.1 I, R_delta=0)`` are run for ``--steps``
+steps. For every controller the program measures the closed-loop cost
+``J = sum_{k >= d} ||y - y_ref||^2 + 0.1 sum ||u||^2``, counted from k = d
+(the first d outputs are fixed by x0 and no input can move them, the same for
+every controller), the output cost from step d on, the input energy
 ``sum ||u||^2``, ``max |u|``, the 2 % settling step and the time per step.
 
 What is expected, with the reason (each a row of the printed table):
@@ -18,13 +20,15 @@ What is expected, with the reason (each a row of the printed table):
   paper's A has eigenvalues 0.27 and -0.07, so the horizon stops mattering
   after a few steps;
 - on the slow plant (spectral radius 0.97, non-minimum-phase) the law's
-  inputs diverge while MPC's stay bounded, and J falls from N = 1 to N = 20.
+  inputs diverge while MPC's stay bounded, and J falls from N = 1 to N = 20;
+- on a plant of ``--plant``, about which nothing is known, only that every
+  run's inputs stay finite.
 
 Writes ``mpc_horizon.csv``, ``mpc_horizon.md`` and ``mpc_horizon.png`` to
 ``--out`` (default ``comparison-output/``). Exit code 0 when every check
 passes, 1 otherwise, 2 on bad input.
 
-Run: ``python comparisons/mpc_horizon.py [--steps 30] [--horizons 1-50] [--out DIR]``.
+Run: ``python comparisons/mpc_horizon.py [--steps 30] [--horizons 1-50] [--plant FILE] [--out DIR]``.
 """
 
 from __future__ import annotations
@@ -38,6 +42,8 @@ import numpy as np
 from perfect_control import Plant, paper_example
 from perfect_control.analysis.verdicts import Check, check_table, exit_code
 from perfect_control.core.random_plants import random_plant
+from perfect_control.errors import PerfectControlError
+from perfect_control.io.plant_files import load_plant
 from perfect_control.mpc.relations import HorizonStudy, compare_horizons
 from perfect_control.plotting import save_figure
 from perfect_control.tables import format_table, markdown_table, write_csv
@@ -69,11 +75,15 @@ def parse_horizons(text: str) -> list[int]:
     return sorted(out)
 
 
-def checks_for(study: HorizonStudy, plant: Plant, horizons: list[int], paper: bool) -> list[Check]:
+def checks_for(study: HorizonStudy, plant: Plant, horizons: list[int], paper: bool | None) -> list[Check]:
+    """The checks of the module docstring: ``paper`` True (A, B, C), False (the slow plant), None (a plant file)."""
     name = plant.name
     law = study.row("law")
     mpc = {r.horizon: r for r in study.rows if r.horizon is not None}
     out: list[Check] = []
+    if paper is None:
+        worst = max(r.max_abs_u for r in mpc.values())
+        return [Check(name, "MPC inputs finite, all N", "finite", f"max|u| {worst:.3g}", bool(np.isfinite(worst)))]
     if paper:
         out.append(
             Check(name, "law settles at d", f"{plant.delay}", f"{law.settling_step}", law.settling_step <= plant.delay)
@@ -171,6 +181,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=30, help="closed-loop steps (default: 30)")
     p.add_argument("--horizons", default="1-50", help="horizons, e.g. 1-50 or 1,5,20 (default: 1-50)")
     p.add_argument(
+        "--plant", metavar="FILE", help="run on this plant file (.toml/.json/.mat/.npz or a built-in name) alone"
+    )
+    p.add_argument(
         "--verbose", action="store_true", help="print every horizon (default: a few; the CSV file has all of them)"
     )
     return p
@@ -193,12 +206,21 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 
-    cases = [(*paper_example(name), True) for name in "ABC"]
-    cases.append((*slow_plant(), False))
+    if args.plant is not None:
+        try:
+            spec = load_plant(args.plant)
+        except PerfectControlError as exc:
+            print(f"mpc_horizon: --plant {args.plant}: {exc}", file=sys.stderr)
+            return 2
+        cases = [(spec.plant, spec.x0, None)]
+    else:
+        cases = [(*paper_example(name), True) for name in "ABC"]
+        cases.append((*slow_plant(), False))
     studies: list[HorizonStudy] = []
     checks: list[Check] = []
     shown = set(horizons) if args.verbose else set(TABLE_HORIZONS) | {horizons[0], horizons[-1]}
     md = [f"# MPC horizon study (Q = I, R = {R_WEIGHT:g} I, R_delta = 0, {args.steps} steps, y_ref = 0)", ""]
+    md += ["J counts the outputs from k = d: y(0..d-1) are fixed by x0 for every controller.", ""]
     for plant, x0, paper in cases:
         study = compare_horizons(plant, x0, horizons, args.steps, Q=1.0, R=R_WEIGHT, R_delta=0.0)
         studies.append(study)
@@ -212,7 +234,7 @@ def main(argv: list[str] | None = None) -> int:
     print(format_table(*checks_table))
     md += ["## Checks", "", markdown_table(*checks_table), ""]
 
-    csv_heads = ["plant", "controller", "horizon", "cost", "output_cost_after_d", "energy", "max_abs_u"]
+    csv_heads = ["plant", "controller", "horizon", "cost_after_d", "output_cost_after_d", "energy", "max_abs_u"]
     csv_heads += ["settling_step", "seconds_per_step"]
     fields = ("label", "horizon", "cost", "output_cost", "energy", "max_abs_u", "settling_step", "seconds_per_step")
     csv_rows = [[s.plant_name, *(getattr(r, f) for f in fields)] for s in studies for r in s.rows]

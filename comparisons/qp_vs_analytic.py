@@ -58,7 +58,8 @@ from perfect_control.analysis.agreement import (
     compare_runs,
 )
 from perfect_control.core.random_plants import random_plant, theorem_plant
-from perfect_control.errors import SolverError
+from perfect_control.errors import PerfectControlError, SolverError
+from perfect_control.io.plant_files import load_plant
 from perfect_control.plotting import save_figure
 from perfect_control.qp.one_step import OneStepQP
 from perfect_control.qp.one_step_problem import DEFAULT_TIKHONOV_EPS
@@ -211,8 +212,14 @@ def near_rank_deficient() -> tuple[Plant, np.ndarray, np.ndarray]:
     return plant, rng.standard_normal(3), rng.standard_normal((1, 3))
 
 
-def cases(quick: bool) -> list[Case]:
-    """Paper examples, the random family and the near-rank-deficient plant; zero and varying reference each."""
+def cases(quick: bool, plant_file: str | None = None) -> list[Case]:
+    """Paper examples, the random family and the near-rank-deficient plant; zero and varying reference each.
+
+    With ``plant_file`` (a plant file or built-in name, see ``load_plant``): that plant alone, from its x0.
+    """
+    if plant_file is not None:
+        spec = load_plant(plant_file)
+        return [Case(spec.plant, spec.x0, None, ref) for ref in ("zero", "varying")]
     plants = [(*paper_example(name), None) for name in ("A", "B", "C")] + random_family(quick)
     plants.append(near_rank_deficient())
     return [Case(p, x0, h, ref) for p, x0, h in plants for ref in ("zero", "varying")]
@@ -645,6 +652,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help=f"{QUICK_SHAPES} random plants, {QUICK_STEPS} steps")
     p.add_argument("--solvers", default=None, help="comma-separated subset of the available solvers")
     p.add_argument(
+        "--plant", metavar="FILE", help="run on this plant file (.toml/.json/.mat/.npz or a built-in name) alone"
+    )
+    p.add_argument(
         "--verbose",
         action="store_true",
         help="print every table in full (default: a summary of lines <= 120 characters; the files have everything)",
@@ -695,7 +705,11 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     steps = QUICK_STEPS if args.quick else STEPS
-    case_list = cases(args.quick)
+    try:
+        case_list = cases(args.quick, args.plant)
+    except PerfectControlError as exc:
+        print(f"qp_vs_analytic: --plant {args.plant}: {exc}", file=sys.stderr)
+        return 2
     plants = {c.plant.name: c.plant for c in case_list}
 
     verbose = args.verbose
@@ -749,25 +763,28 @@ def main(argv: list[str] | None = None) -> int:
     say(format_table(heads, pbody))
     say(PIVOT_LEGEND)
 
-    plant_c, x0_c = paper_example("C")
+    plant_c, x0_c = paper_example("C") if args.plant is None else (case_list[0].plant, case_list[0].x0)
     y_ref_c = np.ones(plant_c.ny)
     points = tikhonov_curve(plant_c, x0_c, y_ref_c, solvers, QUICK_TIKHONOV_EPS if args.quick else TIKHONOV_EPS)
     theads, tbody = _tikhonov_table(points, solvers)
     takeover = ", ".join(f"{s} {_eps_text(takeover_eps(points, s))}" for s in solvers)
     if verbose:
         say(
-            "\nTikhonov curve on paper-c (x0, zero history, y_ref = 1): ||u - u_law|| "
+            f"\nTikhonov curve on {plant_c.name} (x0, zero history, y_ref = 1): ||u - u_law|| "
             "(* = solver accuracy has taken over)"
         )
         say(format_table(theads, tbody))
         say(f"largest eps where solver accuracy takes over: {takeover}")
     else:
-        say(f"\nTikhonov on paper-c, the largest eps where solver accuracy takes over from the bias bound: {takeover}")
+        say(
+            f"\nTikhonov on {plant_c.name}, the largest eps where solver accuracy takes over from the bias bound: "
+            f"{takeover}"
+        )
 
     write_main_csv(rows, out / "qp_vs_analytic.csv")
     _write_tikhonov_csv(points, out / "tikhonov_curve.csv")
     save_figure(
-        plot_tikhonov_curve(points, "Tikhonov: ||u - u_law|| vs eps, paper example C"), out / "tikhonov_curve.png"
+        plot_tikhonov_curve(points, f"Tikhonov: ||u - u_law|| vs eps, {plant_c.name}"), out / "tikhonov_curve.png"
     )
     md = ["# One-step QP vs the closed-form law", "", markdown_table(*_plant_table(plants.values())), ""]
     md += ["## Every run", "", markdown_table(_MAIN_COLUMNS, body), ""]
@@ -779,7 +796,7 @@ def main(argv: list[str] | None = None) -> int:
     if drift:
         md += ["## Closed-loop drift", "", *(f"- {line}" for line in drift), ""]
     md += ["## Per solver and formulation", "", markdown_table(heads, pbody), "", PIVOT_LEGEND, ""]
-    md += ["## Tikhonov curve (paper-c)", "", markdown_table(theads, tbody), ""]
+    md += [f"## Tikhonov curve ({plant_c.name})", "", markdown_table(theads, tbody), ""]
     md += [f"Largest eps where solver accuracy takes over: {takeover}", ""]
     (out / "qp_vs_analytic.md").write_text("\n".join(md), encoding="utf-8")
     say(f"\nwrote {out}/qp_vs_analytic.csv, qp_vs_analytic.md, tikhonov_curve.csv, tikhonov_curve.png")

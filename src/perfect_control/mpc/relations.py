@@ -163,7 +163,7 @@ class HorizonRow:
 
     label: str
     horizon: int | None  # None for the law
-    cost: float  # closed-loop J with the MPC's weights over the whole run
+    cost: float  # closed-loop J with the MPC's weights, outputs counted from k = d (y(0..d-1) no input moves)
     output_cost: float  # sum_{k >= d} ||y(k) - y_ref(k)||^2_Q: the outputs the inputs can change
     energy: float
     max_abs_u: float
@@ -232,7 +232,9 @@ def compare_horizons(
     Every controller starts from ``x0`` with zero history and gets the same
     ``y_ref`` and ``disturbance`` (see :func:`~perfect_control.core.simulate`).
     Each row reports the closed-loop cost ``J`` with the MPC's weights
-    (:func:`closed_loop_cost`), the output cost, the unweighted input energy,
+    (:func:`closed_loop_cost`) with the outputs counted from ``k = d`` (the
+    first d outputs are fixed by ``x0`` and the history, the same for every
+    controller), the output cost from ``k = d``, the unweighted input energy,
     ``max |u|``, the settling step (:func:`settling_step`) and the wall time per step.
     """
     steps = as_positive_int(steps, "steps")
@@ -250,7 +252,7 @@ def compare_horizons(
             HorizonRow(
                 label=label,
                 horizon=N,
-                cost=c["total"],
+                cost=c["total"] - c["output"] + c["output_after_d"],
                 output_cost=c["output_after_d"],
                 energy=c["energy"],
                 max_abs_u=float(np.abs(traj.u).max()),
