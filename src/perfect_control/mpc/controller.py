@@ -55,8 +55,6 @@ see :mod:`perfect_control.mpc.relations`.
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass, field
-from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -67,11 +65,11 @@ from ..core.plant import Plant, as_plant
 from ..errors import InfeasibleError, InvalidParameterError, SolverError
 from ..qp.prediction import PredictionModel
 from ..solvers.contract import SolveRecord
+from .formulation import choose_formulation
+from .plan import MPCPlan
 from .problem import (
     FORMULATIONS,
     MPCQP,
-    MPCBounds,
-    MPCWeights,
     condensed_qp,
     default_variant,
     input_hessian,
@@ -79,6 +77,7 @@ from .problem import (
     mpc_weights,
     sparse_qp,
 )
+from .targets import TARGETS, SteadyStateTarget, as_input_target, input_target_q
 
 __all__ = ["MPC", "MPCPlan", "choose_formulation"]
 
@@ -96,109 +95,6 @@ RELAX_ABSOLUTE = 1e-9
 #: How prioritised soft bounds spend their QPs: ``"auto"`` solves the hard problem first and the two
 #: stages only when it is infeasible; ``"always"`` solves both stages at every step.
 SOFT_STAGES = ("auto", "always")
-
-
-@dataclass(frozen=True, eq=False)
-class MPCPlan:
-    """One MPC solve: the planned inputs, the predicted outputs and the solver's record.
-
-    Attributes
-    ----------
-    u: (N, nu)
-        Planned inputs ``u(k), ..., u(k+N-1)``, time-major; ``u[0]`` is applied.
-    record:
-        The solver's :class:`~perfect_control.solvers.contract.SolveRecord` of the solve that gave ``u``.
-    y_ref: (N, ny)
-        The reference preview ``y_ref(k+d), ..., y_ref(k+d+N-1)`` used.
-    u_prev: (nu,)
-        The last issued input ``u(k-1)`` the rate terms were measured from.
-    formulation:
-        ``"condensed"`` or ``"sparse"``.
-    violation_record:
-        With prioritised soft output bounds, the record of the first stage
-        (least violation); ``None`` otherwise.
-
-    The predicted outputs :attr:`y`, the :attr:`cost` and the
-    :attr:`output_violation` are computed on first access.
-    """
-
-    u: np.ndarray
-    record: SolveRecord
-    y_ref: np.ndarray
-    u_prev: np.ndarray
-    formulation: str
-    violation_record: SolveRecord | None
-    _qp: MPCQP = field(repr=False, compare=False)
-    _theta: np.ndarray = field(repr=False, compare=False)
-    _z: np.ndarray = field(repr=False, compare=False)
-    _weights: MPCWeights = field(repr=False, compare=False)
-    _bounds: MPCBounds = field(repr=False, compare=False)
-
-    @property
-    def horizon(self) -> int:
-        """N."""
-        return self.u.shape[0]
-
-    @cached_property
-    def y(self) -> np.ndarray:
-        """Predicted outputs ``y(k+d), ..., y(k+d+N-1)``, shape (N, ny)."""
-        return self._qp.outputs(self._theta, self._z)
-
-    @cached_property
-    def violation(self) -> np.ndarray:
-        """Predicted violation of the output bounds, ``max(0, y - y_max, y_min - y)``, shape (N, ny).
-
-        Non-zero only where a soft bound had to give way (hard bounds are met
-        to solver tolerance or the solve raised :class:`InfeasibleError`).
-        """
-        b = self._bounds
-        return np.maximum(0.0, np.maximum(self.y - b.y_max, b.y_min - self.y))
-
-    @property
-    def output_violation(self) -> float:
-        """The largest predicted output-bound violation of this plan (0 when none)."""
-        return float(self.violation.max(initial=0.0))
-
-    @cached_property
-    def cost(self) -> float:
-        """The MPC objective ``J`` at the plan, with the penalty ``rho (s + s^2)`` of soft bounds for a
-        finite ``soft_weight`` (prioritised soft bounds have no penalty term: see :attr:`violation`)."""
-        w = self._weights
-        e = self.y - self.y_ref
-        du = np.diff(np.vstack([self.u_prev, self.u]), axis=0)
-        J = np.einsum("ij,jk,ik->", e[:-1], w.Q, e[:-1]) + float(e[-1] @ w.terminal_output_weight @ e[-1])
-        J += np.einsum("ij,jk,ik->", self.u, w.R, self.u)
-        J += np.einsum("ij,jk,ik->", du, w.R_delta, du)
-        dev = self._qp.terminal_deviation(self._theta, self._z)
-        if dev is not None:
-            J += float(dev @ w.P_N @ dev)
-        if self._bounds.output_constraints == "soft" and np.isfinite(self._bounds.soft_weight):
-            s = self.violation[:, self._bounds.bounded_outputs]
-            J += self._bounds.soft_weight * float(np.sum(s + s * s))
-        return float(J)
-
-
-def choose_formulation(plant: Plant, horizon: int, weights: MPCWeights, bounds: MPCBounds) -> tuple[str, MPCQP]:
-    """The rule of ``formulation="auto"``: fewer non-zeros in ``P`` and ``A`` wins, ties to condensed.
-
-    OSQP's work per iteration scales with the non-zeros of its KKT matrix
-    ``[P A'; A -rho^-1 I]``, that is with ``nnz(P) + nnz(A)``. The sparse QP is
-    built first (cheap); the condensed Hessian is dense, ``(N nu)^2``
-    non-zeros, so when that count alone exceeds the sparse total the
-    condensed QP is not even built. The condensed QP wins for short
-    horizons and for plants with many states and few inputs; the sparse one
-    for long horizons.
-
-    Returns the chosen name and its QP (the variant of :func:`default_variant`).
-    """
-    sparse = sparse_qp(plant, horizon, weights, bounds)
-    n_sparse = sparse.problem.P.nnz + sparse.problem.A.nnz
-    if (horizon * plant.nu) ** 2 > n_sparse:
-        return "sparse", sparse
-    condensed = condensed_qp(PredictionModel(plant, horizon), weights, bounds)
-    if condensed.problem.P.nnz + condensed.problem.A.nnz <= n_sparse:
-        return "condensed", condensed
-    return "sparse", sparse
 
 
 class MPC:
@@ -263,6 +159,18 @@ class MPC:
         (needs ``R > 0``) and ``x_s`` the steady state of the last previewed
         reference. With ``"lqr"``, ``R_delta = 0`` and no active bound the first
         move is the infinite-horizon LQR's at every ``N``.
+    u_ref:
+        An input target: the input term of the cost becomes ``||u - u_ref||^2_R``.
+        A vector (held over the horizon) or a preview (T, nu) whose rows are
+        ``u_ref(k), u_ref(k+1), ...`` (the last held). :meth:`plan` and
+        :meth:`control` take one per call too. See :mod:`perfect_control.mpc.targets`.
+    target:
+        ``"steady-state"``: the input target of each previewed reference row is
+        its steady-state input ``u_s`` (:func:`~perfect_control.mpc.targets.steady_state_target`:
+        ``(I - A) x_s = B u_s`` with ``C x_s`` closest to ``y_ref`` in the
+        ``Q``-weighted least squares within the input bounds), so that a
+        reachable constant reference is tracked without offset when ``R > 0``.
+        ``None`` (default): no target (``u_ref`` or zero).
 
     Raises
     ------
@@ -328,6 +236,8 @@ class MPC:
         verbose: bool = False,
         terminal_weight=None,
         soft_stages: str = "auto",
+        u_ref=None,
+        target: str | None = None,
     ) -> None:
         from ..solvers import make_solver  # looked up at call time: CasADi and the solvers load lazily
 
@@ -372,6 +282,15 @@ class MPC:
             else:
                 self.violation_qp = sparse_qp(plant, N, w, b, "violation")
             self.violation_solver = make_solver(solver, self.violation_qp.problem, options, verbose)
+        if target is not None and (target not in TARGETS or u_ref is not None):
+            raise InvalidParameterError(
+                f"target must be None or one of {TARGETS} (and then no u_ref), got {target!r}"
+                + ("" if u_ref is None else " with a u_ref")
+                + "."
+            )
+        self.target = target
+        self.u_ref = None if u_ref is None else as_input_target(u_ref, plant.nu, N)
+        self._targets = None if target is None else SteadyStateTarget(plant, w.Q, b.u_min, b.u_max)
         self.last_plan: MPCPlan | None = None
         self._last_record: SolveRecord | None = None
         self._u_last = np.zeros(plant.nu)
@@ -449,7 +368,22 @@ class MPC:
             return self._u_last
         return self.plant.check_input(u_prev, "u_prev")
 
-    def plan(self, x, u_past=None, y_ref=None, *, u_prev=None) -> MPCPlan:
+    def _input_target(self, r: np.ndarray, u_ref) -> np.ndarray | None:
+        """The (N, nu) input target of this step: the call's ``u_ref``, the steady-state target, or the set one."""
+        if u_ref is not None:
+            return as_input_target(u_ref, self.plant.nu, self.horizon)
+        if self._targets is not None:
+            return self._targets.inputs(r)
+        return self.u_ref
+
+    def _step_vectors(self, theta: np.ndarray, dq: np.ndarray | None):
+        """``q, l, u`` of the step (``None`` where unchanged), ``q`` shifted by the input target's ``dq``."""
+        if dq is None:
+            return self.qp.updates(theta)
+        q, lo, hi = self.qp.vectors(theta)
+        return q + dq, lo, hi
+
+    def plan(self, x, u_past=None, y_ref=None, *, u_prev=None, u_ref=None) -> MPCPlan:
         """Solve the MPC problem at state ``x(k)``: the planned inputs and predicted outputs.
 
         Parameters
@@ -464,6 +398,9 @@ class MPC:
         u_prev:
             Only for ``d = 1``: the last issued input ``u(k-1)``; default the
             input :meth:`control` returned last. :meth:`plan` itself remembers nothing.
+        u_ref:
+            An input target for this call (vector or (T, nu) preview), in
+            place of the controller's ``u_ref`` or steady-state target.
 
         Raises
         ------
@@ -479,9 +416,11 @@ class MPC:
         prev = self._previous_input(up, u_prev)
         qp = self.qp
         theta = qp.theta(x, up, r, prev)
+        U_ref = self._input_target(r, u_ref)
+        dq = None if U_ref is None else input_target_q(self.weights.R, U_ref, qp.problem.P.shape[0])
         first = None
         try:
-            sol = self._hard_first(theta) if self.violation_qp is not None else None
+            sol = self._hard_first(theta, dq) if self.violation_qp is not None else None
             if sol is not None:
                 pass  # the hard problem was feasible: its solution is the prioritised one
             elif self.violation_qp is not None:  # prioritised soft bounds: least violation first
@@ -489,12 +428,13 @@ class MPC:
                 first = self.violation_solver.solve(*self.violation_qp.updates(theta))
                 s_star = np.maximum(self.violation_qp.slacks(first.z), 0.0)
                 q, lo, hi = qp.vectors(theta)  # new arrays, widened in place
+                q = q if dq is None else q + dq
                 qp.relaxed(
                     lo, hi, s_star * (1.0 + RELAX_RELATIVE) + (RELAX_ABSOLUTE + 10.0 * first.record.primal_residual)
                 )
                 sol = self.solver.solve(q=q, l=lo, u=hi)
             else:
-                q, lo, hi = qp.updates(theta)  # None for a vector that never changes: the solver keeps it
+                q, lo, hi = self._step_vectors(theta, dq)  # None for a vector that never changes: kept
                 sol = self.solver.solve(q=q, l=lo, u=hi)
         except SolverError as exc:
             self._last_record = exc.record
@@ -524,29 +464,31 @@ class MPC:
             _z=z,
             _weights=self.weights,
             _bounds=self.bounds,
+            u_target=U_ref,
+            settings=self.settings(),
         )
         self.last_plan = plan
         return plan
 
-    def _hard_first(self, theta: np.ndarray):
+    def _hard_first(self, theta: np.ndarray, dq: np.ndarray | None = None):
         """Prioritised soft bounds, ``soft_stages="auto"``: solve the hard QP (the second stage with no
         widening); its solution when it is feasible (one QP), ``None`` when the solver refuses it."""
         if self.soft_stages != "auto":
             return None
         try:
-            q, lo, hi = self.qp.updates(theta)
+            q, lo, hi = self._step_vectors(theta, dq)
             sol = self.solver.solve(q=q, l=lo, u=hi)
         except SolverError:
             return None  # infeasible (or the solver gave up on it): the least-violation stage decides
         self.soft_counts["one_qp"] += 1
         return sol
 
-    def control(self, x, u_past=None, y_ref=None, *, u_prev=None) -> np.ndarray:
+    def control(self, x, u_past=None, y_ref=None, *, u_prev=None, u_ref=None) -> np.ndarray:
         """The input ``u(k)``: the first move of :meth:`plan` (receding horizon).
 
         For ``d = 1`` the returned input is remembered as ``u(k-1)`` of the next call.
         """
-        u = self.plan(x, u_past, y_ref, u_prev=u_prev).u[0].copy()
+        u = self.plan(x, u_past, y_ref, u_prev=u_prev, u_ref=u_ref).u[0].copy()
         if self.plant.delay == 1:
             self._u_last = u
         return u
@@ -573,6 +515,8 @@ class MPC:
             "soft_stages": self.soft_stages,
             "formulation": self.formulation,
             "solver": self.solver_name,
+            "target": self.target,
+            "u_ref": None if self.u_ref is None else self.u_ref.tolist(),
         }
 
     def __repr__(self) -> str:
