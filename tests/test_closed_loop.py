@@ -169,3 +169,16 @@ def test_channel_figure_one_panel_per_channel_distinct_styles_legend_apart():
     assert len(styles) == 20  # colour and line style pairs stay distinct
     y1 = channels[0]
     assert len(y1.lines) >= 3  # two runs and the reference
+
+
+def test_mpc_settings_in_the_plan_and_in_simulate_output_and_json(tmp_path, capsys):
+    plant, x0 = paper_example("C")
+    mpc = MPC(plant, 3, R=0.01, R_delta=0.0, u_max=1.0)
+    plan = mpc.plan(x0)
+    assert plan.settings == mpc.settings() and plan.settings["horizon"] == 3 and plan.settings["u_max"] == [1.0] * 4
+    out = tmp_path / "s.json"
+    code = main(["simulate", "paper-c", "--controller", "mpc:3", "--R", "0.01", "--steps", "4", "--out", str(out)])
+    assert code == 0
+    assert "settings of mpc:3: horizon=3" in capsys.readouterr().out
+    meta = json.loads(out.read_text())["metadata"]
+    assert meta["settings"]["horizon"] == 3 and meta["settings"]["R"][0][0] == 0.01

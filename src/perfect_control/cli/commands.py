@@ -266,6 +266,11 @@ def cmd_simulate(args) -> int:
         "y_ref": None if y_ref is None else [float(v) for v in y_ref],
         "bounds": {k: [float(x) for x in v] for k, v in bounds.items()},
     }
+    if callable(getattr(controller, "settings", None)):  # MPC: horizon, weights, bounds, formulation, solver
+        from ..analysis.closed_loop import settings_text
+
+        meta["settings"] = controller.settings()
+        print(f"settings of {spec.text}: {settings_text(meta['settings'])}")
     if out is not None:
         print(f"wrote {write_trajectory(traj, prepare_parent(out), metadata=meta)}")
     if plot is not None:
