@@ -80,7 +80,7 @@ import numpy as np
 
 from .._validation import as_positive_int
 from ..core._step_inputs import is_exact_finite
-from ..core.inverses import numerical_rank, pinv, singular_values
+from ..core.inverses import cb_rank, pinv
 from ..core.law import PerfectControl
 from ..core.plant import Plant, as_plant
 from ..core.simulate import _closed_loop
@@ -240,10 +240,10 @@ class _Geometry:
     def __init__(self, plant: Plant, tol: float | None) -> None:
         M = plant.CB
         self.M = M
-        self.range_projector = pinv(M, tol) @ M
-        s = singular_values(M)
-        self.rank = numerical_rank(M, tol)
-        self.sigma_r = float(s[self.rank - 1]) if self.rank > 0 else float("nan")
+        decision = cb_rank(plant.C, plant.B, tol)  # the package's one decision of rank CB
+        self.range_projector = pinv(M, decision.tolerance) @ M
+        self.rank = decision.rank
+        self.sigma_r = decision.sigma_above
 
 
 def _nanmax(values: np.ndarray) -> float:

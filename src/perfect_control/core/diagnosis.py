@@ -6,13 +6,30 @@ With ``M = C B``:
   (so ``nu >= ny``, Remark 3) any right inverse gives ``y(k+d) = y_ref(k+d)``.
 - *non-full rank* means ``rank M < min(nu, ny)``; the law then uses ``M^+``
   and only the part of the error in ``range(M)`` is cancelled:
-  ``y(k+d) - y_ref = (I - M M^+)(f - y_ref)``.
+  ``y(k+d) - y_ref = (I - M M^+)(f - y_ref)``, i.e.
+  ``y(k+d) = M M^+ y_ref + (I - M M^+) f(k)``.
+- *where a constant reference settles*: since ``f(k)`` lies in ``range(C)``,
+  the second term vanishes when ``range(M) = range(C)``, i.e. when
+  ``rank CB = rank C``; the output then settles after ``d`` steps at
+  ``M M^+ y_ref``, the orthogonal projection of ``y_ref`` onto ``range(C)``.
+  When ``rank CB < rank C`` it does not in general: ``(I - M M^+) f(k)``
+  stays, and where the output settles (if it does) depends on the closed
+  loop's dynamics. (Example: the ``A`` and ``C`` of the paper's example B
+  with ``B = [1, .5]' [.5, -.3, .8]``, ``rank CB = 1 < rank C = 2``, settles
+  ``4.2e-3`` away from that projection.) The theorem conditions imply
+  ``rank CB = rank C = n``.
 - *Theorem 2 / Theorem 4*: if ``rank B = n`` and ``rank C = n`` (the paper's
   "det B != 0, det C != 0"), then ``B M^+ C = I_n`` and the law with
   ``y_ref = 0`` drives the state to zero in ``d`` steps (deadbeat, all
   closed-loop poles at the origin), whether ``M`` has full rank or not.
 - *Remark 1*: the plant is assumed controllable,
   ``rank [B, AB, ..., A^{n-1} B] = n``.
+- *rank CB* is decided by the rule relative to the data ``C B`` is computed
+  from, ``max(ny, n, nu) eps ||C|| ||B||``
+  (:func:`~perfect_control.core.inverses.cb_rank`); a ``C B`` that is zero to
+  rounding has rank 0, and the law then gives ``u = 0``. ``rank B``,
+  ``rank C`` and the controllability rank use the rule relative to the
+  matrix itself.
 """
 
 from __future__ import annotations
@@ -21,7 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .inverses import default_tolerance, numerical_rank, pinv, singular_values
+from .inverses import cb_rank, numerical_rank, pinv
 from .plant import Plant
 
 __all__ = ["Diagnosis", "diagnose"]
@@ -36,12 +53,16 @@ class Diagnosis:
     n, nu, ny, delay:
         The plant's sizes.
     rank_B, rank_C, rank_CB:
-        Numerical ranks under ``tolerance`` rule (see :mod:`perfect_control.core.inverses`).
+        Numerical ranks (see :mod:`perfect_control.core.inverses`): ``rank_CB``
+        by the rule relative to the data, ``max(ny, n, nu) eps ||C|| ||B||``,
+        the others relative to the matrix itself; ``tol`` overrides both.
     singular_values_CB:
         All singular values of ``C B``, largest first, so the margin of the
         rank decision can be seen.
     rank_tolerance_CB:
         The threshold used for ``rank_CB``.
+    rank_rule_CB:
+        How that threshold was obtained, e.g. ``"3 eps ||C|| ||B||"`` or ``"tol given"``.
     full_rank:
         ``rank CB = min(nu, ny)``.
     output_tracking:
@@ -56,9 +77,13 @@ class Diagnosis:
         Remark 1: the controllability matrix has rank ``n``.
     output_projector:
         ``M M^+``, the orthogonal projector onto the outputs the law can
-        reach, ``range(C B)``. Under the theorem conditions this equals the
-        projector onto ``range(C)`` and a constant reference settles at
-        ``output_projector @ y_ref``.
+        reach, ``range(C B)``.
+    settles_at_projection:
+        ``rank CB = rank C``: then ``range(C B) = range(C)``,
+        ``output_projector`` is the projector onto ``range(C)``, and a
+        constant reference settles after ``d`` steps at
+        ``output_projector @ y_ref``. When False it does not in general (see
+        the module docstring); compute the closed loop rather than assume.
     """
 
     n: int
@@ -76,6 +101,20 @@ class Diagnosis:
     deadbeat_guaranteed: bool
     controllable: bool
     output_projector: np.ndarray
+    rank_rule_CB: str = ""
+    settles_at_projection: bool = False
+
+    @property
+    def sigma_above_tolerance(self) -> float:
+        """``sigma_r`` of ``C B``: the smallest singular value counted in ``rank_CB`` (``nan`` for rank 0)."""
+        r = self.rank_CB
+        return float(self.singular_values_CB[r - 1]) if r > 0 else float("nan")
+
+    @property
+    def sigma_below_tolerance(self) -> float:
+        """``sigma_{r+1}`` of ``C B``: the largest singular value not counted (``nan`` when all are)."""
+        s, r = self.singular_values_CB, self.rank_CB
+        return float(s[r]) if r < s.size else float("nan")
 
     @property
     def rank_decision_margin(self) -> float:
@@ -94,6 +133,11 @@ class Diagnosis:
     def case(self) -> str:
         """A one-line description of the rank case, in the paper's terms."""
         shape = "nu < ny" if self.nu < self.ny else ("nu = ny" if self.nu == self.ny else "nu > ny")
+        if self.rank_CB == 0:
+            return (
+                f"CB is zero to rounding ({shape}, rank CB = 0): no input reaches the outputs in d steps, "
+                "and the law gives u = 0"
+            )
         if not self.full_rank:
             return f"non-full rank ({shape}, rank CB = {self.rank_CB} < min(nu, ny) = {min(self.nu, self.ny)})"
         if self.output_tracking:
@@ -104,13 +148,23 @@ class Diagnosis:
         sv = ", ".join(f"{s:.3g}" for s in self.singular_values_CB)
         yes = {True: "yes", False: "no"}
         margin = self.rank_decision_margin
-        close = f"; close call, margin {margin:.2g}" if margin < 100 else ""
+        close = "; close call" if margin < 100 else ""
+        rule = f" = {self.rank_rule_CB}" if self.rank_rule_CB else ""
+        around = ", ".join(
+            f"{label} = {value:.3g}"
+            for label, value in (("sigma_r", self.sigma_above_tolerance), ("sigma_r+1", self.sigma_below_tolerance))
+            if value == value
+        )
+        decision = f"rank tolerance {self.rank_tolerance_CB:.2g}{rule}; {around}; margin {margin:.2g}{close}"
+        projection = "yes (rank CB = rank C)" if self.settles_at_projection else "not in general (rank CB < rank C)"
         rows = [
             ("sizes", f"n = {self.n}, nu = {self.nu}, ny = {self.ny}, delay d = {self.delay}"),
             ("rank B, rank C, rank CB", f"{self.rank_B}, {self.rank_C}, {self.rank_CB}"),
-            ("singular values of CB", f"{sv}  (rank tolerance {self.rank_tolerance_CB:.2g}{close})"),
+            ("singular values of CB", sv or "(none)"),
+            ("rank decision on CB", decision),
             ("case", self.case),
             ("exact output tracking", yes[self.output_tracking]),
+            ("const. y_ref settles at C C^+ y_ref", projection),
             ("Theorem 2: rank B = rank C = n", yes[self.theorem_conditions]),
             ("deadbeat guaranteed (y_ref = 0)", yes[self.deadbeat_guaranteed]),
             ("controllable (Remark 1)", yes[self.controllable]),
@@ -120,22 +174,44 @@ class Diagnosis:
 
 
 def _controllability_matrix(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    blocks = [B]
-    for _ in range(A.shape[0] - 1):
-        blocks.append(A @ blocks[-1])
+    """``[B, AB, ..., A^{n-1} B]``; if a power overflows, ``[B, (A/a) B, ..., (A/a)^{n-1} B]`` with ``a = ||A||``.
+
+    Scaling ``A`` by a positive number scales each block by a positive
+    number, which leaves the rank unchanged; it keeps a plant with large
+    entries (``1e200``) from overflowing to inf.
+    """
+    with np.errstate(over="ignore", invalid="ignore"):
+        blocks = [B]
+        for _ in range(A.shape[0] - 1):
+            blocks.append(A @ blocks[-1])
+        K = np.hstack(blocks)
+        if np.isfinite(K).all():
+            return K
+        As = A / np.abs(A).max()
+        Bs = B / max(np.abs(B).max(), np.finfo(np.float64).tiny)
+        blocks = [Bs]
+        for _ in range(A.shape[0] - 1):
+            blocks.append(As @ blocks[-1])
     return np.hstack(blocks)
 
 
 def diagnose(plant: Plant, tol: float | None = None) -> Diagnosis:
-    """Diagnose ``plant``; ``tol`` overrides the rank threshold for every rank decision."""
+    """Diagnose ``plant``; ``tol`` overrides the rank threshold for every rank decision.
+
+    Raises
+    ------
+    NonFiniteError
+        ``C B`` overflows (entries of ``C`` and ``B`` too large to multiply): rescale the plant.
+    """
+    decision = cb_rank(plant.C, plant.B, tol)
     M = plant.CB
-    s = singular_values(M, "CB")
+    s = decision.singular_values
     rank_B = numerical_rank(plant.B, tol)
     rank_C = numerical_rank(plant.C, tol)
-    rank_CB = numerical_rank(M, tol)
+    rank_CB = decision.rank
     n = plant.n
     theorem = rank_B == n and rank_C == n
-    projector = M @ pinv(M, tol)
+    projector = M @ pinv(M, decision.tolerance)
     projector.setflags(write=False)
     return Diagnosis(
         n=n,
@@ -146,11 +222,13 @@ def diagnose(plant: Plant, tol: float | None = None) -> Diagnosis:
         rank_C=rank_C,
         rank_CB=rank_CB,
         singular_values_CB=s,
-        rank_tolerance_CB=default_tolerance(s, M.shape) if tol is None else float(tol),
+        rank_tolerance_CB=decision.tolerance,
         full_rank=rank_CB == min(plant.nu, plant.ny),
         output_tracking=rank_CB == plant.ny,
         theorem_conditions=theorem,
         deadbeat_guaranteed=theorem,
         controllable=numerical_rank(_controllability_matrix(plant.A, plant.B), tol) == n,
         output_projector=projector,
+        rank_rule_CB=decision.rule,
+        settles_at_projection=rank_CB == rank_C,
     )

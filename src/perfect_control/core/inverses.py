@@ -13,22 +13,48 @@ decomposition ``M = U S V^T``: ``F = U_r S_r`` and ``G = V_r^T``. Then
 ``G G^T = I`` and ``F^T F = S_r^2`` exactly, and eq. (7) reduces to
 ``V_r S_r^{-1} U_r^T`` with no squaring at all.
 
-Rank rule (one rule for the whole package, overridable everywhere): a
-singular value counts when it exceeds
+Rank rule (one rule for the whole package, overridable everywhere by ``tol``):
+a singular value of ``M`` counts when it exceeds
 
-.. math::  \\text{tol} = \\max(m, n) \\, \\varepsilon \\, \\sigma_{\\max},
+.. math::  \\text{tol} = \\max(\\text{dims}) \\, \\varepsilon \\, s,
 
-the default of ``numpy.linalg.matrix_rank`` and MATLAB's ``rank``.
+with ``s`` the size of the data ``M`` is computed from (:func:`rank_rule`):
+
+- for a matrix given as data (``B``, ``C``, a controllability matrix), ``s``
+  is ``sigma_max(M)`` and the dimensions are those of ``M``: the default of
+  ``numpy.linalg.matrix_rank`` and MATLAB's ``rank``;
+- for ``M = C B`` (:func:`cb_rank`, used by the law, the diagnosis, the
+  one-step QP and the comparisons), ``s = ||C||_2 ||B||_2`` and the
+  dimensions are those of ``C`` (ny x n) and ``B`` (n x nu). ``C B`` is
+  *computed*, and the rounding of the product is of the order of
+  ``n eps ||C|| ||B||``, whatever ``sigma_max(C B)`` is. A threshold relative
+  to ``sigma_max(C B)`` alone has no absolute scale: when ``C B`` is zero to
+  rounding (a realisation in which ``C B = 0`` structurally, seen with a
+  Wood-Berry column realised by python-control/slycot, computed
+  ``sigma = 2.2e-16``) it is ``1e-31``, the rounding counts as rank 1, and
+  the law divides by it (a gain of ``4.5e15``, inputs of ``2e186`` after 12
+  steps). With the data's scale such a ``C B`` has rank 0, and the law
+  gives ``u = 0`` (its diagnosis says so).
+
+Since ``sigma_max(C B) <= ||C|| ||B||`` the rule for ``C B`` is never more
+permissive than the relative one. :class:`RankDecision` keeps the singular
+values, the threshold and the rank together, so that the margin of a
+decision can be reported (see :class:`~perfect_control.core.diagnosis.Diagnosis`).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from .._validation import as_matrix, as_nonnegative_float
-from ..errors import RankConditionError
+from ..errors import NonFiniteError, RankConditionError
 
 __all__ = [
+    "RankDecision",
+    "rank_rule",
+    "cb_rank",
     "default_tolerance",
     "singular_values",
     "numerical_rank",
@@ -50,6 +76,128 @@ def _tolerance(sigma: np.ndarray, shape: tuple[int, int], tol: float | None) -> 
     if tol is None:
         return default_tolerance(sigma, shape)
     return as_nonnegative_float(tol, "tol")
+
+
+@dataclass(frozen=True)
+class RankDecision:
+    """A rank decision with its evidence: the singular values, the threshold, the rank, and the rule.
+
+    Attributes
+    ----------
+    singular_values:
+        All singular values of the matrix, largest first.
+    tolerance:
+        The threshold: a singular value counts when it is larger.
+    rank:
+        How many singular values exceed ``tolerance``.
+    rule:
+        How ``tolerance`` was obtained, in words (e.g.
+        ``"3 eps ||C|| ||B||"`` or ``"tol given"``).
+    """
+
+    singular_values: np.ndarray
+    tolerance: float
+    rank: int
+    rule: str
+
+    @property
+    def sigma_above(self) -> float:
+        """``sigma_r``, the smallest singular value counted (``nan`` for rank 0)."""
+        return float(self.singular_values[self.rank - 1]) if self.rank > 0 else float("nan")
+
+    @property
+    def sigma_below(self) -> float:
+        """``sigma_{r+1}``, the largest singular value not counted (``nan`` when every one counts)."""
+        s = self.singular_values
+        return float(s[self.rank]) if self.rank < s.size else float("nan")
+
+    @property
+    def margin(self) -> float:
+        """``min(sigma_r / tol, tol / sigma_{r+1})``: how clear the decision was (infinite with nothing on a side).
+
+        A margin near 1 means that a singular value lies close to the
+        threshold, so that a small change of the data or of ``tol`` would
+        change the rank.
+        """
+        s, tol, r = self.singular_values, self.tolerance, self.rank
+        above = s[r - 1] / tol if r > 0 and tol > 0 else np.inf
+        below = tol / s[r] if r < s.size and s[r] > 0 else np.inf
+        return float(min(above, below))
+
+
+def rank_rule(M, scale: float | None = None, tol: float | None = None, *, dims=None, name: str = "M") -> RankDecision:
+    """The package's one rank rule: ``rank M`` = singular values above ``max(dims) eps scale`` (or ``tol``).
+
+    Parameters
+    ----------
+    M:
+        The matrix whose rank is decided.
+    scale:
+        The size of the data ``M`` was computed from, e.g. ``||C|| ||B||``
+        for ``M = C B`` (see the module docstring); ``None``: ``sigma_max(M)``,
+        the rule for a matrix given as data.
+    tol:
+        An explicit threshold, which overrides the rule.
+    dims:
+        The dimensions entering ``max(dims)``; default ``M.shape``.
+
+    Raises
+    ------
+    NonFiniteError
+        ``M`` holds NaN or inf (e.g. a product that overflowed), or the
+        threshold overflowed.
+    """
+    M = np.asarray(M, dtype=np.float64)
+    if not np.isfinite(M).all():
+        raise NonFiniteError(
+            f"{name} holds NaN or inf (it overflowed: the data it is computed from is too large), so its rank "
+            "cannot be decided. Rescale the plant's units (states, inputs, outputs) so that its entries stay "
+            "well below 1e150."
+        )
+    s = np.linalg.svd(M, compute_uv=False) if M.size else np.zeros(0)
+    width = max(dims if dims is not None else M.shape, default=0)
+    if tol is not None:
+        threshold, rule = as_nonnegative_float(tol, "tol"), "tol given"
+    elif not s.size:
+        threshold, rule = 0.0, "empty matrix"
+    else:
+        eps = np.finfo(np.float64).eps
+        if scale is None:
+            threshold, rule = float(width * eps * s[0]), f"{width} eps sigma_max"
+        else:
+            threshold, rule = float(width * eps * float(scale)), f"{width} eps x data scale {float(scale):.3g}"
+        if not np.isfinite(threshold):
+            raise NonFiniteError(
+                f"the rank threshold of {name} overflowed (data scale {scale}); rescale the plant's units."
+            )
+    return RankDecision(s, threshold, int(np.count_nonzero(s > threshold)), rule)
+
+
+def cb_rank(C, B, tol: float | None = None) -> RankDecision:
+    """The rank of ``C B`` by the rule relative to its data: ``max(ny, n, nu) eps ||C||_2 ||B||_2``.
+
+    The one decision of ``rank CB`` for the whole package: the law, the
+    diagnosis, the one-step QP's skeleton factorisation, MPC's uniqueness
+    check and the comparisons all take it from here. ``tol`` overrides the
+    threshold. Returns a :class:`RankDecision` whose ``rule`` reads
+    ``"<k> eps ||C|| ||B||"``.
+
+    Raises
+    ------
+    NonFiniteError
+        ``C B`` overflowed (entries of ``C`` and ``B`` too large), or ``||C|| ||B||`` did.
+    """
+    C, B = np.asarray(C, dtype=np.float64), np.asarray(B, dtype=np.float64)
+    dims = (C.shape[0], C.shape[1], B.shape[1])
+    with np.errstate(over="ignore", invalid="ignore"):
+        M = C @ B
+        normC = float(np.linalg.norm(C, 2)) if C.size else 0.0
+        normB = float(np.linalg.norm(B, 2)) if B.size else 0.0
+        scale = normC * normB
+    decision = rank_rule(M, scale, tol, dims=dims, name="CB = C B")
+    if tol is None and decision.singular_values.size:
+        return RankDecision(decision.singular_values, decision.tolerance, decision.rank, f"{max(dims)} eps ||C|| ||B||")
+    return decision
 
 
 def singular_values(M, name: str = "M") -> np.ndarray:

@@ -21,7 +21,7 @@ import numpy as np
 from .._validation import as_matrix
 from ..errors import InvalidParameterError, RankConditionError
 from ._step_inputs import StepInputBuffer
-from .inverses import numerical_rank, pinv
+from .inverses import cb_rank, pinv
 from .plant import Plant, as_plant
 
 __all__ = ["PerfectControl"]
@@ -43,7 +43,16 @@ class PerfectControl:
         (nu, ny): any right inverse, ``M X = I``, for a plant with
         ``rank M = ny``; it is checked.
     tol:
-        Rank threshold, see :mod:`perfect_control.core.inverses`.
+        Rank threshold of ``CB``; by default the package's rule
+        ``max(ny, n, nu) eps ||C|| ||B||`` (:func:`~perfect_control.core.inverses.cb_rank`),
+        so that a ``CB`` that is zero to rounding has rank 0 and the law gives
+        ``u = 0`` for it rather than dividing by rounding errors.
+
+    Attributes
+    ----------
+    rank_decision:
+        The :class:`~perfect_control.core.inverses.RankDecision` of ``rank CB``
+        (singular values, threshold, rank) the inverse was built with.
 
     Notes
     -----
@@ -54,7 +63,8 @@ class PerfectControl:
     def __init__(self, plant: Plant, inverse="pinv", tol: float | None = None) -> None:
         self.plant = plant = as_plant(plant)
         M = plant.CB
-        self.inverse = self._choose_inverse(M, inverse, tol)
+        self.rank_decision = cb_rank(plant.C, plant.B, tol)
+        self.inverse = self._choose_inverse(M, inverse, self.rank_decision.tolerance, self.rank_decision.rank)
         self.inverse.setflags(write=False)
         Phi, H = plant.free_response_matrices
         self.state_gain = -(self.inverse @ Phi)  # multiplies x(k)
@@ -67,13 +77,12 @@ class PerfectControl:
         self._inputs = StepInputBuffer(plant)
 
     @staticmethod
-    def _choose_inverse(M: np.ndarray, inverse, tol) -> np.ndarray:
+    def _choose_inverse(M: np.ndarray, inverse, tol: float, r: int) -> np.ndarray:
         ny, nu = M.shape
         if isinstance(inverse, str):
             if inverse == "pinv":
                 return pinv(M, tol)
             if inverse == "min-norm-right":
-                r = numerical_rank(M, tol)
                 if r != ny:
                     raise RankConditionError(
                         f"inverse='min-norm-right' needs rank CB = ny = {ny}, but rank CB = {r}. "
@@ -85,7 +94,6 @@ class PerfectControl:
             )
 
         X = np.array(as_matrix(inverse, "inverse", (nu, ny)))
-        r = numerical_rank(M, tol)
         if r != ny:
             raise RankConditionError(
                 f"a user-supplied inverse is a right inverse, which needs rank CB = ny = {ny}; rank CB = {r}. "

@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from .._validation import as_nonnegative_float, as_positive_int
-from ..core.inverses import rank_factorization
+from ..core.inverses import cb_rank, rank_factorization
 from ..core.law import PerfectControl
 from ..core.plant import Plant
 from ..core.simulate import Trajectory, simulate
@@ -77,9 +77,13 @@ def _residual(plant: Plant, x, u_past, y_ref) -> np.ndarray:
     return r
 
 
-def _svd(M: np.ndarray, tol: float | None):
-    """``U_r, s_r, V_r^T`` from the skeleton factors ``F = U_r S_r``, ``G = V_r^T`` of :func:`rank_factorization`."""
-    F, G = rank_factorization(M, tol)
+def _svd(plant: Plant, tol: float | None):
+    """``U_r, s_r, V_r^T`` of ``M = CB`` from the skeleton factors ``F = U_r S_r``, ``G = V_r^T``.
+
+    Of :func:`rank_factorization`, at the package's decision of ``rank CB``
+    (:func:`~perfect_control.core.inverses.cb_rank`).
+    """
+    F, G = rank_factorization(plant.CB, cb_rank(plant.C, plant.B, tol).tolerance)
     s = np.linalg.norm(F, axis=0)
     return F / s, s, G
 
@@ -90,7 +94,7 @@ def tikhonov_input(plant: Plant, eps: float, x, u_past=None, y_ref=None, tol: fl
     An oracle for :func:`tikhonov_mpc` that involves no QP solver.
     """
     eps = as_nonnegative_float(eps, "eps", positive=True)
-    U, s, Vt = _svd(plant.CB, tol)
+    U, s, Vt = _svd(plant, tol)
     r = _residual(plant, x, u_past, y_ref)
     return Vt.T @ ((s / (s * s + eps)) * (U.T @ r))
 
@@ -98,7 +102,7 @@ def tikhonov_input(plant: Plant, eps: float, x, u_past=None, y_ref=None, tol: fl
 def tikhonov_bound(plant: Plant, eps: float, x, u_past=None, y_ref=None, tol: float | None = None) -> float:
     """``eps ||r|| / sigma_r^3``: a bound on ``||u_eps - u_law||`` at this state (0 when ``rank CB = 0``)."""
     eps = as_nonnegative_float(eps, "eps", positive=True)
-    _, s, _ = _svd(plant.CB, tol)
+    _, s, _ = _svd(plant, tol)
     if s.size == 0:
         return 0.0
     return float(eps * np.linalg.norm(_residual(plant, x, u_past, y_ref)) / s.min() ** 3)

@@ -61,7 +61,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .._validation import as_bounds, as_nonnegative_float, read_only
-from ..core.inverses import least_squares_left_inverse, rank_factorization
+from ..core.inverses import cb_rank, least_squares_left_inverse, rank_factorization
 from ..core.plant import Plant, as_plant
 from ..errors import InvalidParameterError
 from ..solvers.contract import QPProblem
@@ -202,7 +202,9 @@ def build_one_step_qp(
     eps:
         Tikhonov weight (> 0), used by ``"tikhonov"`` only.
     tol:
-        Rank threshold for the skeleton factorisation (package rule by default).
+        Rank threshold for the skeleton factorisation; by default the
+        package's rule for ``C B``, ``max(ny, n, nu) eps ||C|| ||B||``
+        (:func:`~perfect_control.core.inverses.cb_rank`), the same decision as the law's.
 
     Returns
     -------
@@ -223,7 +225,7 @@ def build_one_step_qp(
     weight = as_nonnegative_float(eps, "eps", positive=True) if formulation == "tikhonov" else None
 
     M = model.Gamma
-    F, G = rank_factorization(M, tol)
+    F, G = rank_factorization(M, cb_rank(model.plant.C, model.plant.B, tol).tolerance)
     W = np.hstack([-model.Phi, -model.H, np.eye(ny)])
     n_p = W.shape[1]
     bounded = bool(np.isfinite(lo).any() or np.isfinite(hi).any())
