@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from conftest import rng_for
 
-from perfect_control import PAPER_EXAMPLES, InvalidParameterError, Plant, paper_example
+from perfect_control import PAPER_EXAMPLES, InvalidParameterError, PerfectControl, Plant, paper_example, simulate
 from perfect_control.core.random_plants import rank_deficient_plant, theorem_plant
 
 
@@ -78,3 +78,26 @@ def test_rank_decision_margin_flags_close_calls():
     close = Plant(np.eye(2) * 0.5, np.diag([1.0, 1.5 * tol]), np.eye(2)).diagnose()
     assert close.rank_CB == 2 and 1.0 < close.rank_decision_margin < 2.0
     assert "close call" in str(close) and "close call" not in str(clear)
+
+
+def test_a_constant_reference_settles_at_its_projection_only_when_rank_cb_equals_rank_c():
+    """The counterexample: example B's A and C with a rank-1 B, rank CB = 1 < rank C = 2.
+
+    y(k+d) = M M^+ y_ref + (I - M M^+) f(k): the second term stays when range(CB) != range(C). A long
+    rollout (the loop's poles are inside 0.02, so 400 steps settle to rounding) is the oracle.
+    """
+    base, x0 = paper_example("B")
+    plant = Plant(base.A, np.outer([1.0, 0.5], [0.5, -0.3, 0.8]), base.C, base.delay)
+    diag = plant.diagnose()
+    assert (diag.rank_C, diag.rank_CB) == (2, 1) and not diag.settles_at_projection
+    assert "not in general (rank CB < rank C)" in str(diag)
+    y_ref = np.ones(3)
+    traj = simulate(plant, PerfectControl(plant), x0, 400, y_ref=y_ref)
+    settled = traj.y[-1]
+    assert np.abs(traj.y[-1] - traj.y[-2]).max() <= 1e-12  # it has settled
+    onto_C = plant.C @ np.linalg.pinv(plant.C) @ y_ref  # numpy's pinv as the oracle of both projectors
+    onto_CB = plant.CB @ np.linalg.pinv(plant.CB) @ y_ref
+    assert np.linalg.norm(settled - onto_C) > 1.0  # seen: 1.69
+    assert np.linalg.norm(settled - onto_CB) > 4e-3  # seen: 4.2e-3
+    for name in PAPER_EXAMPLES:  # rank CB = rank C = 2: the projection holds (tests/test_law.py checks it)
+        assert paper_example(name)[0].diagnose().settles_at_projection

@@ -4,8 +4,11 @@ For each example of Section V the law runs twice, with ``y_ref = 0`` (Figs.
 2, 4, 6: deadbeat after d steps) and with a constant non-zero reference
 (Figs. 1, 3, 5). The paper does not state its non-zero reference; we use
 ``y_ref = REFERENCE_LEVEL * [1, 1, ..., 1]``. By Theorem 1 it is not reached;
-the outputs settle after d steps at its orthogonal projection onto
-``range(C)``.
+in the three examples ``rank CB = rank C`` (``= 2``), so ``range(CB) = range(C)``
+and the outputs settle after d steps at its orthogonal projection onto
+``range(C)``. That is a property of these plants, not of every non-full-rank
+plant: when ``rank CB < rank C`` the output settles elsewhere in general (see
+:mod:`perfect_control.core.diagnosis`).
 """
 
 from __future__ import annotations
@@ -53,8 +56,8 @@ class ExampleRun:
 
     ``zero_ref_max_output`` is ``max |y(k)|`` over ``k >= d`` with ``y_ref = 0``
     (the paper: zero). ``projection_error`` is ``max |y(k) - P y_ref|`` over
-    ``k >= d`` with ``P`` the projector onto ``range(CB)`` (zero under the
-    theorem conditions), and ``reference_gap`` is
+    ``k >= d`` with ``P`` the projector onto ``range(CB)`` (zero when
+    ``rank CB = rank C``, as in the three examples), and ``reference_gap`` is
     ``max |y(k) - y_ref|`` there (Theorem 1: not zero).
     """
 
@@ -151,7 +154,7 @@ def figure_caption(run: ExampleRun, zero_reference: bool, level: float = REFEREN
         return f"{head}, y_ref = 0:\nevery output is zero from k = d = {run.delay} on"
     return (
         f"{head},\ny_ref = {level:g} on every output (our choice; the paper gives no value): "
-        f"not reached,\noutputs settle from k = d at its projection onto range(C)"
+        f"not reached,\noutputs settle from k = d at its projection onto range(C) (here rank CB = rank C)"
     )
 
 

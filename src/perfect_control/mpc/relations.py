@@ -151,7 +151,8 @@ def settling_step(y: np.ndarray, band: float = 0.02) -> int:
 
     The usual 2 % settling time, measured against the run's final output
     (a reference that is not reachable — the law's Theorem 1 case — settles
-    at its projection, not at itself). A deadbeat response settles at d.
+    elsewhere than at itself: at its projection onto ``range(C)`` when
+    ``rank CB = rank C``). A deadbeat response settles at d.
     """
     dev = np.abs(np.asarray(y) - y[-1]).max(axis=1)
     peak = dev.max()
