@@ -16,10 +16,12 @@ C A^{d-1} B]``, and the closed loop is ``z(k+1) = (A_z - B_z K) z(k)``; for
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .._validation import as_matrix
-from ..errors import InvalidParameterError, RankConditionError
+from ..errors import InvalidParameterError, NonFiniteError, RankConditionError
 from ._step_inputs import StepInputBuffer
 from .inverses import cb_rank, pinv
 from .plant import Plant, as_plant
@@ -27,6 +29,7 @@ from .plant import Plant, as_plant
 __all__ = ["PerfectControl"]
 
 _NAMED_INVERSES = ("pinv", "min-norm-right")
+_isfinite = math.isfinite
 
 
 class PerfectControl:
@@ -54,27 +57,65 @@ class PerfectControl:
         The :class:`~perfect_control.core.inverses.RankDecision` of ``rank CB``
         (singular values, threshold, rank) the inverse was built with.
 
+    Raises
+    ------
+    NonFiniteError
+        A gain is not finite: ``C A^d`` or a ``C A^p B`` overflowed (``A`` too
+        large for the delay), ``X`` overflowed (a singular value of ``CB``
+        counted in its rank is too small to invert, e.g. ``B`` scaled by
+        ``1e-320``), or a product of ``X`` with them overflowed; the message
+        names the gain. ``C B`` itself overflowing is refused by the rank rule.
+
     Notes
     -----
     All gains are computed here, once. :meth:`control` costs one
-    matrix-vector product with the precomputed ``[-K, X]``.
+    matrix-vector product with the precomputed ``[-K, X]``, and a sum of
+    its entries that tells a finite result from an overflowed one.
     """
 
     def __init__(self, plant: Plant, inverse="pinv", tol: float | None = None) -> None:
         self.plant = plant = as_plant(plant)
         M = plant.CB
         self.rank_decision = cb_rank(plant.C, plant.B, tol)
-        self.inverse = self._choose_inverse(M, inverse, self.rank_decision.tolerance, self.rank_decision.rank)
-        self.inverse.setflags(write=False)
-        Phi, H = plant.free_response_matrices
-        self.state_gain = -(self.inverse @ Phi)  # multiplies x(k)
-        self.history_gain = -(self.inverse @ H)  # multiplies vec(u_past), newest first
+        with np.errstate(over="ignore", invalid="ignore"):  # overflow is refused below, by name
+            self.inverse = self._choose_inverse(M, inverse, self.rank_decision.tolerance, self.rank_decision.rank)
+            self.inverse.setflags(write=False)
+            Phi, H = plant.free_response_matrices
+            self.state_gain = -(self.inverse @ Phi)  # multiplies x(k)
+            self.history_gain = -(self.inverse @ H)  # multiplies vec(u_past), newest first
         self.reference_gain = self.inverse  # multiplies y_ref(k+d)
+        self._check_gains(Phi, H)
         # One matrix for one product per step: u = G @ [x; vec(u_past); y_ref].
         self._gain = np.hstack([self.state_gain, self.history_gain, self.reference_gain])
         self._gain.setflags(write=False)
         self._nz = plant.n + (plant.delay - 1) * plant.nu
         self._inputs = StepInputBuffer(plant)
+
+    def _check_gains(self, Phi: np.ndarray, H: np.ndarray) -> None:
+        """Refuse a gain that is not finite, naming it and why it overflowed."""
+        d, decision = self.plant.delay, self.rank_decision
+        if not np.isfinite(self.inverse).all():
+            raise NonFiniteError(
+                f"the reference gain X = (CB)^+ is not finite: 1 / sigma_r overflows for the smallest singular "
+                f"value of CB counted in its rank, sigma_r = {decision.sigma_above:.3g} (threshold "
+                f"{decision.tolerance:.3g}). Rescale the plant's inputs or outputs, or pass a larger tol."
+            )
+        if not np.isfinite(Phi).all():
+            raise NonFiniteError(
+                f"the state gain -X C A^d is not finite: C A^{d} overflowed (|A| up to "
+                f"{np.abs(self.plant.A).max():.3g}, delay d = {d}). Rescale the plant's states or time base."
+            )
+        if not np.isfinite(H).all():
+            raise NonFiniteError(
+                "the history gain -X [C A B, ..., C A^(d-1) B] is not finite: a product C A^p B overflowed "
+                f"(delay d = {d}). Rescale the plant's states or inputs."
+            )
+        for name, gain in (("state gain -X C A^d", self.state_gain), ("history gain -X H", self.history_gain)):
+            if not np.isfinite(gain).all():
+                raise NonFiniteError(
+                    f"the {name} is not finite: the product of X = (CB)^+ (up to {np.abs(self.inverse).max():.3g}) "
+                    "with the free-response matrix overflowed. Rescale the plant."
+                )
 
     @staticmethod
     def _choose_inverse(M: np.ndarray, inverse, tol: float, r: int) -> np.ndarray:
@@ -133,7 +174,20 @@ class PerfectControl:
             The reference ``y_ref(k+d)``, length ny; ``None`` means zero.
         """
         # One cheap validation and one precomputed product (see _step_inputs).
-        return self._gain.dot(self._inputs.fill(x, u_past, y_ref))
+        u = self._gain.dot(self._inputs.fill(x, u_past, y_ref))
+        # NaN/inf propagate through the sum of the entries (Python floats: no numpy call, no warning); a finite
+        # sum beyond 1e308 only costs a second look
+        if not _isfinite(sum(u.tolist())) and not np.isfinite(u).all():
+            raise self._overflow(u)
+        return u
+
+    def _overflow(self, u: np.ndarray) -> NonFiniteError:
+        p = self._inputs.array
+        return NonFiniteError(
+            f"the law's input u = X [y_ref(k+d) - f(k)] overflowed (entry {int(np.flatnonzero(~np.isfinite(u))[0])} "
+            f"is {u[~np.isfinite(u)][0]}): the step's data reach |x|, |u_past|, |y_ref| up to {np.abs(p).max():.3g} "
+            f"against gains up to {np.abs(self._gain).max():.3g}. Rescale the plant's units."
+        )
 
     def predicted_output(self, x, u_past=None, y_ref=None) -> np.ndarray:
         """``y(k+d) = f(k) + M u(k)`` under the law; equals ``y_ref - (I - M X)(y_ref - f)``."""

@@ -207,6 +207,12 @@ def simulate(
     Returns
     -------
     Trajectory
+
+    Raises
+    ------
+    NonFiniteError
+        The closed loop overflowed: a controller's input or a state is not
+        finite; the message names the step (a trajectory never holds NaN or inf).
     """
     as_plant(plant)
     if not callable(getattr(controller, "control", None)):
@@ -245,7 +251,10 @@ def _closed_loop(
     for k in range(steps):
         refs[k] = reference(k)
         u_past = inputs[k : k + d - 1][::-1]  # u(k-1), ..., u(k-d+1)
-        u = controller.control(xs[k], u_past, reference(k + d))
+        try:
+            u = controller.control(xs[k], u_past, reference(k + d))
+        except NonFiniteError as exc:  # the loop's own data overflowed (its inputs were checked): name the step
+            raise _at_step(exc, k, xs[k]) from None
         if check_u and not is_exact_finite(u, u_shape):  # the cheap check, else the full one
             u = _checked_input(u, k, controller, nu)
         us[k] = u
@@ -256,10 +265,24 @@ def _closed_loop(
             x_next = x_next + wk
         xs[k + 1] = x_next
     refs[steps] = reference(steps)
+    if not np.isfinite(xs[steps]).all():
+        raise NonFiniteError(
+            f"the closed loop overflowed: the state x({steps}) = A x({steps - 1}) + B u({steps - d}) is not finite. "
+            "Rescale the plant's units, or check that the loop is stable."
+        )
     ys = xs @ plant.C.T
     for a in (xs, us, ys, refs, history):
         a.setflags(write=False)
     return Trajectory(x=xs, u=us, y=ys, y_ref=refs, u_history=history, delay=d)
+
+
+def _at_step(exc: NonFiniteError, k: int, x: np.ndarray) -> NonFiniteError:
+    """The controller's ``NonFiniteError`` at step k, saying where the loop overflowed."""
+    cause = ""
+    if not np.isfinite(x).all():
+        cause = f" The state x({k}) itself is not finite: the closed loop overflowed at step {k - 1}."
+    advice = " Rescale the plant's units, or check that the loop is stable."
+    return type(exc)(f"at step {k} of the closed loop: {exc}{cause}{advice}")
 
 
 def _checked_input(u, k: int, controller: Any, nu: int) -> np.ndarray:
@@ -308,6 +331,13 @@ def simulate_batch(plant: Plant, law: Any, x0s, steps: int, y_ref=None, u_histor
     x0s: (batch, n) initial states.
     y_ref: as in :func:`simulate`, shared by all runs (callables are evaluated once per step).
     u_history: ``None``, one history (d-1, nu) for all runs, or (batch, d-1, nu).
+
+    Raises
+    ------
+    NonFiniteError
+        A run overflowed: the message names the first step at which an input
+        or a state of a run is not finite, and that run (its row of ``x0s``),
+        where :func:`simulate` of that run raises at the same step.
     """
     as_plant(plant)
     G = getattr(law, "gain", None)
@@ -347,11 +377,33 @@ def simulate_batch(plant: Plant, law: Any, x0s, steps: int, y_ref=None, u_histor
     inputs = np.empty((batch, steps + d - 1, nu))  # u(j) at index j + d - 1
     inputs[:, : d - 1] = hist[:, ::-1]
     xs[:, 0] = X0
-    for k in range(steps):
-        past = inputs[:, k : k + d - 1][:, ::-1].reshape(batch, -1)  # u(k-1), ..., u(k-d+1)
-        u = xs[:, k] @ Gx.T + past @ Gu.T + reference(k + d) @ Gr.T
-        us[:, k] = u
-        inputs[:, k + d - 1] = u
-        xs[:, k + 1] = xs[:, k] @ plant.A.T + inputs[:, k] @ plant.B.T
+    with np.errstate(over="ignore", invalid="ignore"):  # an overflow is refused below, naming its step and run
+        for k in range(steps):
+            past = inputs[:, k : k + d - 1][:, ::-1].reshape(batch, -1)  # u(k-1), ..., u(k-d+1)
+            u = xs[:, k] @ Gx.T + past @ Gu.T + reference(k + d) @ Gr.T
+            us[:, k] = u
+            inputs[:, k + d - 1] = u
+            xs[:, k + 1] = xs[:, k] @ plant.A.T + inputs[:, k] @ plant.B.T
+    _refuse_overflow(xs, us)
     ys = xs @ plant.C.T
     return BatchTrajectory(x=xs, u=us, y=ys, y_ref=refs, u_history=hist, delay=d)
+
+
+def _refuse_overflow(xs: np.ndarray, us: np.ndarray) -> None:
+    """Raise ``NonFiniteError`` naming the first step (and its run) at which ``u(k)`` or ``x(k+1)`` is not finite.
+
+    The same runs under :func:`simulate` raise at that step; a batch is
+    checked once, after the loop (one pass over the arrays).
+    """
+    if np.isfinite(xs).all() and np.isfinite(us).all():
+        return
+    bad_u = ~np.isfinite(us).all(axis=2)  # (batch, steps): u(k)
+    bad_x = ~np.isfinite(xs[:, 1:]).all(axis=2)  # (batch, steps): x(k+1), computed at step k
+    bad = bad_u | bad_x
+    k = int(np.flatnonzero(bad.any(axis=0))[0])
+    run = int(np.flatnonzero(bad[:, k])[0])
+    what = f"the input u({k})" if bad_u[run, k] else f"the state x({k + 1})"
+    raise NonFiniteError(
+        f"simulate_batch: run {run} (row {run} of x0s) overflowed at step {k}: {what} is not finite. "
+        "Rescale the plant's units, or check that the loop is stable (simulate() raises at the same step)."
+    )
