@@ -73,6 +73,9 @@ MAY_REFUSE: dict[tuple[str, str], str] = {
     ("casadi:qrqp", "least-squares"): "QRQP: singular KKT matrix",
     ("qpsolvers:highs", "tikhonov"): "HiGHS stops at stationarity ~3e-5 on a curvature of 1e-2: the dual check "
     "refuses the answer",
+    ("qpsolvers:highs", "least-squares"): "HiGHS stops at stationarity ~6e-8 on the smallest non-zero curvature "
+    "0.04 of M'M (example B): M u off by ~2e-6, which the bound of the singular check refuses",
+    ("casadi:highs", "least-squares"): "as qpsolvers:highs",
     ("casadi:highs", "tikhonov"): "as qpsolvers:highs",
 }
 

@@ -349,17 +349,14 @@ class _Fixed(QPSolver):
 
     name = "fixed"
 
-    def __init__(self, problem: QPProblem, z, y=None, ok: bool = True, status: str = "solved", dual_residual=None):
+    def __init__(self, problem: QPProblem, z, y=None, ok: bool = True, status: str = "solved"):
         self.checker = AnswerChecker(problem, PRIMAL_TOLERANCE["default"].value, name=self.name)
         self.answer = np.asarray(z, dtype=float), None if y is None else np.asarray(y, dtype=float), ok, status
-        self.dual_residual = dual_residual  # the solver's own ||Pz + q + A'y||_inf, as OSQP reports it
 
     def solve(self, q=None, l=None, u=None):
         self.checker.take(q, l, u)
         z, y, ok, status = self.answer
-        return self.checker.finish(
-            z, y, status=status, ok=ok, iterations=3, solve_time=0.0, dual_residual=self.dual_residual
-        )
+        return self.checker.finish(z, y, status=status, ok=ok, iterations=3, solve_time=0.0)
 
     @property
     def _A_ineq(self):  # the checker's block of inequality rows, as the tests inspect it
@@ -431,13 +428,13 @@ def test_a_stationary_point_with_a_wrong_signed_multiplier_is_refused_even_with_
     z, y = np.array([2.0]), np.array([-1.0])
     assert problem.P @ z + problem.q + problem.A.T @ y == pytest.approx(0.0)  # stationary, feasible
     with pytest.raises(SolverError, match="inaccurate") as info:
-        _Fixed(problem, z, y, dual_residual=0.0).solve()
+        _Fixed(problem, z, y).solve()
     record = info.value.record
     # the bound (1) exceeded the tolerance, so the error was measured: the KKT point of the corrected
     # active set is z* = 1, at distance 1, the true error
     assert record.error_estimate == pytest.approx(1.0)
     assert record.rejection.startswith("distance 1 to the KKT point"), record.rejection
-    right = _Fixed(problem, [1.0], [0.0], dual_residual=0.0).solve()  # the minimiser, no multiplier
+    right = _Fixed(problem, [1.0], [0.0]).solve()  # the minimiser, no multiplier
     assert right.record.success and right.record.error_estimate <= 1e-15  # the rounding floor of r only
 
 

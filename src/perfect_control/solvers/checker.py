@@ -11,53 +11,36 @@ answer into an :class:`Assessment` and a
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
 
 from ..errors import InfeasibleError, SolverError
+from .assessment import Assessment, singular_checks
 from .checks import (
     complementarity_term,
     curvature,
     curvature_from_eigenvalues,
+    curvature_parts,
     drop_absent_multipliers,
-    kkt_residuals,
     primal_violation,
-    residual_floor,
     rounding_constants,
     stationarity_error,
+    violation_effect,
+    violation_floor,
 )
 from .contract import BOUND_CLIP, DEFAULT_DUAL_TOLERANCE, QPProblem, QPSolution, SolveRecord
 from .kkt import KKTPoint, refine_on_active_set
 
 __all__ = ["Assessment", "AnswerChecker"]
 
+_sqrt = math.sqrt
+
 #: Above this many entries a sparse block of ``A`` (density at most :data:`_SPARSE_DENSITY`) is multiplied
 #: as CSR in the per-step checks.
 _DENSE_PRODUCT_MAX = 20_000
 _SPARSE_DENSITY = 0.1
-
-
-@dataclass(frozen=True)
-class Assessment:
-    """The checks of one answer (see :meth:`AnswerChecker.assess`); ``failures`` names each failed one.
-
-    ``kkt_point`` is the verified KKT point the answer was measured against, when the residual bounds
-    alone could not settle the matter (``None`` otherwise); ``refined`` says whether that was attempted.
-    """
-
-    violation: float
-    stationarity: float
-    error_estimate: float
-    failures: tuple[str, ...]
-    kkt_point: KKTPoint | None = None
-    refined: bool = False
-
-    @property
-    def accepted(self) -> bool:
-        return not self.failures
 
 
 class AnswerChecker:
@@ -89,26 +72,40 @@ class AnswerChecker:
       at the barrier level), move ``z`` onto its side (an active row
       ``g_i`` short of it), or, for a nearly degenerate row, the bound
       ``sqrt(|y_i| g_i / mu)`` that follows from
-      ``mu ||z - z*||^2 <= r'(z - z*) + sum_i |y_i| g_i``. With only the
-      solver's own ``||r||_inf`` (OSQP) the cheap bound
-      ``sqrt(nz) ||r||_inf / mu`` is tried first; the exact terms are
-      computed from ``y`` only when it does not already settle the matter.
-      ``e`` is a bound for the worst direction (the residual could lie along
-      the eigenvector of ``mu``, and on an ill-conditioned ``P`` it can
-      exceed the actual error by orders of magnitude); when it exceeds the
+      ``mu ||z - z*||^2 <= r'(z - z*) + sum_i |y_i| g_i``. ``e`` is a bound
+      for the worst direction (the residual could lie along the eigenvector
+      of ``mu``, and on an ill-conditioned ``P`` it can exceed the actual
+      error by orders of magnitude); when it exceeds the
       tolerance the actual error is measured instead: the distance
       ``||z - z_kkt||_inf`` to the verified KKT point of the active set that
       ``(z, y)`` indicate (:meth:`refine`, a factorisation paid only then).
       Without such a point the bound decides;
-    - with ``mu = 0`` (or not computed, see :data:`~perfect_control.solvers.checks.CURVATURE_MAX_VARIABLES`):
-      the stationarity residual ``||r||_inf`` is at most
-      ``dual_tolerance * max(1, ||q||_inf, ||Pz||_inf, ||A'y||_inf)`` and the
+    - with ``mu = 0`` (``P`` singular on the free directions: the minimiser
+      is not unique): the stationarity residual ``||r||_inf`` is at most
+      ``dual_tolerance * max(1, ||q||_inf, ||Pz||_inf, ||A'y||_inf)``, the
       complementarity ``max_i |y_i| * (distance of (Az)_i to the side y_i
       points at; 1 if that side is absent)`` at most
-      ``dual_tolerance * max(1, ||y||_inf)``.
+      ``dual_tolerance * max(1, ||y||_inf)``, *and* the error of the part of
+      ``z`` that every minimiser shares (its component orthogonal to the
+      directions along which the minimiser is not unique, see
+      :func:`~perfect_control.solvers.checks.curvature_parts`; for a
+      least-squares QP ``min ||Mz - r||^2`` it determines ``M z``) is at most
+      ``dual_tolerance * max(1, ||z||_inf)``. That error is bounded by
+      ``||r||_2 / mu_plus`` (``mu_plus`` the smallest non-zero curvature)
+      when no inequality row exists, and otherwise measured as the distance
+      of that component to the verified KKT point of the answer's active set
+      plus that point's own bound. Residuals small relative to the terms do
+      not bound that error: a bounded least-squares stage was accepted by
+      them 6e-5 off (tolerance 3.6e-6);
+    - with the curvature not computed (problems beyond
+      :data:`~perfect_control.solvers.checks.CURVATURE_MAX_VARIABLES`), the
+      relative residual tests and the distance to the verified KKT point.
 
-    Without duals (and without the solver's own residual) the primal test and
-    the solver's status decide. A refused answer raises
+    Every figure is computed from the returned point and duals, never taken
+    from the solver's report; an answer without duals cannot be checked for
+    optimality and is refused. NaN or inf anywhere in a check refuses the
+    answer (every comparison is written ``not x <= tol``), and an accepted
+    answer always has a finite ``error_estimate``. A refused answer raises
     :class:`~perfect_control.errors.SolverError` whose message and
     ``record.rejection`` name each failed check with its numbers.
 
@@ -133,6 +130,7 @@ class AnswerChecker:
     ) -> None:
         self.name = name
         self.problem = problem
+        problem.check_finite(name)
         self.primal_tolerance = float(primal_tolerance)
         self.dual_tolerance = float(DEFAULT_DUAL_TOLERANCE.value if dual_tolerance is None else dual_tolerance)
         self.P = np.ascontiguousarray(problem.P.toarray(), dtype=np.float64)  # C order: faster products
@@ -142,10 +140,19 @@ class AnswerChecker:
         self.u = np.array(problem.u, dtype=np.float64)
         self.l_clipped = np.maximum(self.l, -BOUND_CLIP)
         self.u_clipped = np.minimum(self.u, BOUND_CLIP)
+        m, n = self.A.shape
+        # [A, 0; P, A'] [z; y] = [Az; Pz + A'y]: the per-step path's one product (rows of r first)
+        self._K = np.ascontiguousarray(np.block([[self.P, self.A.T], [self.A, np.zeros((m, m))]]))
         self._row_norms = np.linalg.norm(self.A, axis=1)
         self._sqrt_nz = math.sqrt(max(problem.n_variables, 1))
         self._rounding, self._P_norm, self._At_norm = rounding_constants(self.P, self.A)
+        self._A_norm = float(np.abs(self.A).sum(axis=1).max(initial=0.0))  # ||A||_inf, for the violation floor
+        self._P_lambda_max: float | None = None
+        self._P_identity = bool(np.array_equal(self.P, np.eye(self.P.shape[0])))
+        self._q_norm = math.sqrt(self.q.dot(self.q))
+        self._violation_factor = violation_floor(1.0, self._rounding, self._A_norm)
         self._mu: float | None = None  # curvature, computed at the first check that needs it
+        self._singular: tuple[float, np.ndarray | None] | None = None  # (mu_plus, kernel), when mu = 0
         self._set_rows(np.zeros(0, dtype=int), np.arange(self.l.size))  # the rows mu was computed for
         self._bounds_changed = False
 
@@ -158,6 +165,7 @@ class AnswerChecker:
         """
         if q is not None:
             self.q = q
+            self._q_norm = math.sqrt(q.dot(q))  # for the rounding floor; NaN stays NaN
         if l is not None:
             self.l = l
             self.l_clipped = np.maximum(l, -BOUND_CLIP)
@@ -186,13 +194,25 @@ class AnswerChecker:
         eq = np.flatnonzero(is_eq)
         self._set_rows(eq, np.flatnonzero(~is_eq))
         self._mu = curvature(self.P, self.A[eq] if eq.size else None)
+        self._singular = None
         self._bounds_changed = False
         return self._mu
+
+    def singular_parts(self) -> tuple[float, np.ndarray | None]:
+        """``(mu_plus, kernel)`` of :func:`~perfect_control.solvers.checks.curvature_parts` for the rows of
+        the last :meth:`curvature` (computed once per set of equality rows; for a singular ``P``)."""
+        if self._singular is None:
+            eq = self._eq_rows
+            A_eq = self.A[eq] if self._eq_count else None
+            _, mu_plus, kernel = curvature_parts(self.P, A_eq)
+            self._singular = (mu_plus, kernel)
+        return self._singular
 
     def seed_curvature(self, eigenvalues: np.ndarray) -> None:
         """Take ``mu`` from the ascending eigenvalues of ``P`` when no row is an equality (saves a solve)."""
         if self._mu is None and not np.any(self.l == self.u) and eigenvalues.size:
             self._mu = curvature_from_eigenvalues(eigenvalues)
+            self._singular = None
             self._set_rows(np.zeros(0, dtype=int), np.arange(self.l.size))
 
     def _set_rows(self, eq: np.ndarray, ineq: np.ndarray) -> None:
@@ -251,38 +271,58 @@ class AnswerChecker:
         r_inf, r2 = stationarity_error(self.P, self.q, self.A, z, y, self._rounding)
         return r_inf, r2, self._complementarity(z, y, mu)
 
-    def _cheap_estimate(self, z: np.ndarray, y: np.ndarray, stationarity: float, mu: float, stop: float) -> float:
-        """``sqrt(nz) (||r||_inf + delta) / mu`` plus the complementarity term, from the solver's own ``||r||_inf``.
-
-        ``delta`` is :func:`~perfect_control.solvers.checks.residual_floor`. The complementarity term
-        (skipped for an empty ``y``) is only added when the first part is at
-        most ``stop``: beyond it the estimate already fails whatever the term is.
-        """
-        floor = residual_floor(z, self.q, y, self._rounding, self._P_norm, self._At_norm)
-        estimate = self._sqrt_nz * (stationarity + floor) / mu
-        if estimate <= stop and y.size:
-            estimate += self._complementarity(z, y, mu)
-        return estimate
-
     # ------------------------------------------------------------------ the checks
-    def quick_accept(self, z: np.ndarray, y: np.ndarray, violation: float, stationarity: float) -> float | None:
-        """The per-step path of :meth:`assess`: the estimate if the cheap bound accepts ``(z, y)``, else ``None``.
+    def quick_accept(self, z: np.ndarray, y: np.ndarray) -> tuple[float, float, float, float] | None:
+        """The per-step path of :meth:`assess`: ``(estimate, violation, stationarity, objective)`` if a cheap bound
+        accepts ``(z, y)``, else ``None`` (the answer then goes to :meth:`assess`, which may still accept it).
 
-        With the solver's own constraint violation and ``||Pz + q + A'y||_inf``
-        (OSQP's unscaled ``prim_res`` and ``dual_res``): accepted when the
-        violation is at most ``primal_tolerance``, the curvature ``mu`` is
-        positive, and ``sqrt(nz) (||r||_inf + delta) / mu`` (``delta`` the
-        rounding floor, :func:`~perfect_control.solvers.checks.residual_floor`) plus the complementarity term
-        (:func:`~perfect_control.solvers.checks.complementarity_term`) is at most ``dual_tolerance``. ``None``
-        sends the answer to the full checks, which may still accept it.
+        Everything is computed from the point, in a few matrix-vector
+        products: ``Az``, ``r = Pz + q + A'y``. Accepted when the violation of
+        ``l <= Az <= u`` is at the rounding floor
+        (:func:`~perfect_control.solvers.checks.violation_floor`; its 2-norm
+        against ``sqrt(m)`` floors), the curvature ``mu`` is positive, and
+        ``(||r||_2 + sqrt(nz) delta) / mu`` (``delta`` the rounding floor,
+        :func:`~perfect_control.solvers.checks.residual_floor`) plus the
+        complementarity term is at most ``dual_tolerance``. NaN or inf
+        anywhere gives ``None``. The figures returned (for the record) are
+        the largest violation and ``||r||_inf``.
         """
-        if not violation <= self.primal_tolerance:  # also nan
+        n, m = z.size, y.size
+        if m:  # one product gives P z + A'y and A z: [P, A'; A, 0] [z; y]
+            w = self._K.dot(np.concatenate((z, y)))
+            r, Az = w[:n], w[n:]
+        else:
+            r, Az = self.P.dot(z), self.A.dot(z)
+        l = self.l
+        equalities = l is self.u  # every row an equality (one array, as the one-step plans pass)
+        if equalities:
+            e = Az - l
+        else:
+            e = np.maximum(l - Az, Az - self.u)
+            np.maximum(e, 0.0, out=e)
+        zz = z.dot(z)
+        z_norm = _sqrt(zz)
+        floor = self._violation_factor * z_norm  # violation_floor(||z||), see checks
+        if not e.dot(e) <= e.size * floor * floor:  # rounding only; also NaN / inf
             return None
-        mu = self.curvature()
+        mu = self._mu if (self._mu is not None and not self._bounds_changed) else self.curvature()
         if not mu > 0.0:  # singular P, or not computed
             return None
-        estimate = self._cheap_estimate(z, y, stationarity, mu, self.dual_tolerance)
-        return estimate if estimate <= self.dual_tolerance else None
+        q_norm = self._q_norm
+        if q_norm:
+            r += self.q
+        y_norm = _sqrt(y.dot(y)) if m else 0.0
+        delta = self._rounding * (self._P_norm * z_norm + q_norm + self._At_norm * y_norm)  # residual_floor
+        dtol = self.dual_tolerance
+        estimate = (_sqrt(r.dot(r)) + self._sqrt_nz * delta) / mu
+        if not equalities and m and estimate <= dtol:
+            estimate += self._complementarity(z, y, mu)
+        if not estimate <= dtol:  # also NaN
+            return None
+        violation = max(map(abs, e.tolist())) if e.size else 0.0  # finite here: e'e was
+        stationarity = max(map(abs, r.tolist())) if n else 0.0
+        zPz = zz if self._P_identity else z.dot(self.P.dot(z))
+        return estimate, violation, stationarity, 0.5 * zPz + (self.q.dot(z) if q_norm else 0.0)
 
     def refine(self, z: np.ndarray, y: np.ndarray) -> KKTPoint | None:
         """:func:`~perfect_control.solvers.kkt.refine_on_active_set` on the current data and tolerances."""
@@ -299,69 +339,73 @@ class AnswerChecker:
             sparse=(self.problem.P, self.problem.A),
         )
 
-    def assess(
-        self,
-        z: np.ndarray,
-        dual: np.ndarray | None,
-        *,
-        ok: bool,
-        dual_residual: float | None = None,
-        violation: float | None = None,
-        refine: bool = True,
-    ) -> Assessment:
-        """Run the checks of the class docstring on ``(z, dual)``; the solver's own figures when trusted.
+    def assess(self, z: np.ndarray, dual: np.ndarray | None, *, ok: bool, refine: bool = True) -> Assessment:
+        """Run the checks of the class docstring on ``(z, dual)``, every figure computed from the point.
 
-        ``violation`` and ``dual_residual`` are the solver's reports of the
-        constraint violation and of ``||Pz + q + A'y||_inf`` (OSQP's unscaled
-        ``prim_res`` and ``dual_res``); otherwise they are computed here.
         The dual checks run only when the solver reports success and the
         point is feasible. ``refine=False`` lets the bound decide without
-        measuring the actual error (no factorisation: for a first pass that a
-        more accurate solve will follow if it is refused).
+        measuring the actual error when ``mu > 0`` (no factorisation: for a
+        first pass that a more accurate solve will follow if it is refused);
+        with ``mu = 0`` the error can only be measured, and is.
         """
-        viol, failures = self._primal_check(z, violation)
-        stationarity = float("nan") if dual_residual is None else float(dual_residual)
+        viol, failures = self._primal_check(z)
+        nan = float("nan")
         if not ok or failures:
-            return Assessment(viol, stationarity, float("nan"), tuple(failures))
+            return Assessment(viol, nan, nan, tuple(failures))
         if dual is None and self.l.size == 0:
             dual = np.zeros(0)
-        if dual is None and dual_residual is None:  # nothing to judge optimality by
-            return Assessment(viol, stationarity, float("nan"), ())
+        if dual is None:
+            return Assessment(
+                viol, nan, nan, ("the solver returned no duals, so the optimality of its point cannot be checked",)
+            )
+        y = np.asarray(dual, dtype=np.float64)
+        if y.shape != self.l.shape:
+            return Assessment(viol, nan, nan, (f"the duals have shape {y.shape}, expected {self.l.shape}",))
         mu = self.curvature()
         if mu > 0.0:  # False for nan: not computed
-            return self._bounded_checks(z, dual, viol, stationarity, dual_residual is not None, mu, refine)
-        return self._relative_checks(z, dual, viol, stationarity, mu)
+            assessment = self._bounded_checks(z, y, viol, mu, refine)
+        else:
+            assessment = self._singular_checks(z, y, viol, mu)
+        if assessment.accepted and not math.isfinite(assessment.error_estimate):  # never accept without a bound
+            return Assessment(
+                viol,
+                assessment.stationarity,
+                assessment.error_estimate,
+                (f"error estimate {assessment.error_estimate} is not a finite number: the answer cannot be certified",),
+                assessment.kkt_point,
+                assessment.refined,
+            )
+        return assessment
 
-    def _primal_check(self, z: np.ndarray, violation: float | None) -> tuple[float, list[str]]:
-        """The constraint violation (the solver's, when given) and the failure it makes, if any."""
-        viol = primal_violation(self.A, z, self.l, self.u) if violation is None else float(violation)
+    def _primal_check(self, z: np.ndarray) -> tuple[float, list[str]]:
+        """The constraint violation at ``z`` and the failure it makes, if any (NaN or inf fails)."""
+        viol = primal_violation(self.A, z, self.l, self.u)
         tol = self.primal_tolerance
         if viol <= tol:  # False for nan; the relative test is only needed (and paid) above tol
             return viol, []
-        scale = max(1.0, float(np.abs(self.A @ z).max(initial=0.0))) if viol == viol else 1.0
-        if viol <= tol * scale:
+        scale = max(1.0, float(np.abs(self.A @ z).max(initial=0.0))) if math.isfinite(viol) else 1.0
+        if viol <= tol * scale and math.isfinite(scale):
             return viol, []
         return viol, [f"constraint violation {viol:.3g} > tolerance {tol:.1g} x max(1, ||Az||_inf) = {tol * scale:.3g}"]
 
-    def _bounded_checks(self, z, dual, viol: float, stationarity: float, own: bool, mu: float, refine: bool):
-        """The checks for ``mu > 0``: the cheap bound (solver's own residual), the full bound, the KKT point."""
+    def _limit(self, z: np.ndarray) -> float:
+        """``dual_tolerance * max(1, ||z||_inf)`` (NaN when ``z`` is not finite, which no test passes)."""
+        size = float(np.abs(z).max(initial=0.0))
+        return self.dual_tolerance * (size if size > 1.0 or size != size else 1.0)
+
+    def _bounded_checks(self, z, y, viol: float, mu: float, refine: bool) -> Assessment:
+        """The checks for ``mu > 0``: the bound from the residuals, else the distance to the KKT point."""
         dtol = self.dual_tolerance
-        estimate, comp = float("nan"), 0.0
-        limit = dtol * max(1.0, float(np.abs(z).max(initial=0.0)))
-        if own:  # the solver's own residual: the cheap bound first (as quick_accept)
-            y = np.zeros(0) if dual is None else np.asarray(dual, dtype=np.float64)
-            estimate = self._cheap_estimate(z, y, stationarity, mu, limit)
-            if estimate <= dtol:  # within the tolerance whatever ||z||
-                return Assessment(viol, stationarity, estimate, ())
-        if estimate <= limit or dual is None:  # accepted by the cheap bound, or nothing more to compute from
-            failures = () if estimate <= limit else (self._bound_failure(estimate, limit, stationarity, mu, comp),)
-            return Assessment(viol, stationarity, estimate, failures)
-        y = np.asarray(dual, dtype=np.float64)
+        limit = self._limit(z)
         stationarity, r2, comp = self._error_terms(z, y, mu)
         estimate = r2 / mu + comp
-        if estimate <= limit or not refine:
-            failures = () if estimate <= limit else (self._bound_failure(estimate, limit, stationarity, mu, comp),)
-            return Assessment(viol, stationarity, estimate, failures)
+        if estimate <= limit and not self._at_rounding(z, viol):  # the residual bound ignores the violation's effect
+            estimate += self._violation_effect(z, viol, mu)
+        if estimate <= limit:
+            return Assessment(viol, stationarity, estimate, ())
+        if not refine:
+            failure = self._bound_failure(estimate, limit, stationarity, mu, comp)
+            return Assessment(viol, stationarity, estimate, (failure,))
         point = self.refine(z, y)  # the bound is for the worst direction: measure the error
         if point is None:
             failure = self._bound_failure(estimate, limit, stationarity, mu, comp)
@@ -383,6 +427,16 @@ class AnswerChecker:
             )
         return Assessment(viol, stationarity, measured, failures, point, True)
 
+    def _at_rounding(self, z: np.ndarray, viol: float) -> bool:
+        """Whether ``viol`` is at most rounding (:func:`~perfect_control.solvers.checks.violation_floor`)."""
+        return viol <= violation_floor(math.sqrt(z.dot(z)), self._rounding, self._A_norm)
+
+    def _violation_effect(self, z: np.ndarray, viol: float, mu: float) -> float:
+        """:func:`~perfect_control.solvers.checks.violation_effect` on this problem (an SVD, paid only then)."""
+        if self._P_lambda_max is None:
+            self._P_lambda_max = float(np.linalg.norm(self.P, 2)) if self.P.size else 0.0
+        return violation_effect(self.A, self.l, self.u, z, viol, self.primal_tolerance, self._P_lambda_max / mu)
+
     def _bound_failure(self, estimate: float, limit: float, stationarity: float, mu: float, comp: float) -> str:
         return (
             f"estimated error of z {estimate:.3g} > tolerance {self.dual_tolerance:.1g} x max(1, ||z||_inf) = "
@@ -390,34 +444,14 @@ class AnswerChecker:
             f"mu = {mu:.3g} of P" + (f", complementarity term {comp:.3g})" if comp else ")")
         )
 
-    def _relative_checks(self, z, dual, viol: float, stationarity: float, mu: float) -> Assessment:
-        """The checks for ``mu = 0`` or not computed: residuals relative to the size of the terms."""
-        dtol = self.dual_tolerance
-        why = "P is singular on the feasible directions" if mu == 0.0 else "curvature not computed (large problem)"
-        failures = []
-        if dual is None:  # the solver's own residual only
-            stat_scale = 1.0
-            if not stationarity <= dtol and stationarity == stationarity:
-                stat_scale = max(1.0, float(np.abs(self.q).max(initial=0.0)))
-            if not stationarity <= dtol * stat_scale:
-                failures.append(
-                    f"stationarity residual ||Pz + q + A'y||_inf = {stationarity:.3g} > tolerance {dtol:.1g} x "
-                    f"max(1, ||q||_inf) = {dtol * stat_scale:.3g} ({why})"
-                )
-            return Assessment(viol, stationarity, float("nan"), tuple(failures))
-        y = np.asarray(dual, dtype=np.float64)
-        stationarity, stat_scale, comp, comp_scale = kkt_residuals(self.P, self.q, self.A, self.l, self.u, z, y)
-        if not stationarity <= dtol * stat_scale:
-            failures.append(
-                f"stationarity residual ||Pz + q + A'y||_inf = {stationarity:.3g} > tolerance {dtol:.1g} x "
-                f"max(1, ||q||, ||Pz||, ||A'y||) = {dtol * stat_scale:.3g} ({why})"
-            )
-        if not comp <= dtol * comp_scale:
-            failures.append(
-                f"complementarity max |y_i| x gap_i = {comp:.3g} > tolerance {dtol:.1g} x max(1, ||y||_inf) = "
-                f"{dtol * comp_scale:.3g} ({why})"
-            )
-        return Assessment(viol, stationarity, float("nan"), tuple(failures))
+    def _singular_checks(self, z, y, viol: float, mu: float) -> Assessment:
+        """The checks for ``mu = 0`` or not computed: :func:`~perfect_control.solvers.assessment.singular_checks`."""
+        return singular_checks(self, z, y, viol, mu)
+
+    def _has_inequalities(self) -> bool:
+        """Whether a row that is not an equality exists (at the last :meth:`curvature`)."""
+        rows = self._ineq_rows
+        return (rows.stop > rows.start) if isinstance(rows, slice) else bool(rows.size)
 
     # ------------------------------------------------------------------ the record
     def finish(
@@ -430,10 +464,8 @@ class AnswerChecker:
         iterations: int | None,
         solve_time: float,
         objective: float | None = None,
-        dual_residual: float | None = None,
         infeasible: bool = False,
         raw: Any = None,
-        violation: float | None = None,
         assessment: Assessment | None = None,
     ) -> QPSolution:
         """Check the answer (:meth:`assess`, unless ``assessment`` is given), build the record, raise or return.
@@ -444,7 +476,7 @@ class AnswerChecker:
         whose ``rejection`` lists the failed checks.
         """
         if assessment is None:
-            assessment = self.assess(z, dual, ok=ok, dual_residual=dual_residual, violation=violation)
+            assessment = self.assess(z, dual, ok=ok)
         if objective is None:
             objective = self.objective(z) if np.isfinite(z).all() else float("nan")
         failures = list(assessment.failures)

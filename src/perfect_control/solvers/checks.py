@@ -30,11 +30,15 @@ __all__ = [
     "CURVATURE_MAX_VARIABLES",
     "primal_violation",
     "curvature",
+    "curvature_parts",
     "curvature_from_eigenvalues",
     "kkt_residuals",
     "complementarity_term",
     "rounding_constants",
     "residual_floor",
+    "violation_floor",
+    "violation_effect",
+    "VIOLATION_FLOOR_FACTOR",
     "stationarity_error",
     "drop_absent_multipliers",
 ]
@@ -45,6 +49,10 @@ CURVATURE_MAX_VARIABLES = 4000
 
 #: A curvature below this times ``nz * eps * lambda_max`` is rounding: ``P`` is singular there.
 _SINGULAR_FACTOR = 10.0
+
+#: A constraint violation at most this times ``sqrt(k) eps ||A||_inf ||z||_2`` is the rounding of ``Az - b``
+#: itself (:func:`violation_floor`).
+VIOLATION_FLOOR_FACTOR = 20.0
 
 
 def primal_violation(A: np.ndarray, z: np.ndarray, l: np.ndarray, u: np.ndarray) -> float:
@@ -75,25 +83,49 @@ def curvature(P: np.ndarray, A_eq: np.ndarray | None = None) -> float:
     when the equality rows leave no free direction, and ``nan`` for problems
     larger than :data:`CURVATURE_MAX_VARIABLES` (not computed). The null
     space is taken from a pivoted QR of ``A_eq'`` (dependent rows allowed).
+    See :func:`curvature_parts` for the singular case.
+    """
+    return curvature_parts(P, A_eq)[0]
+
+
+def curvature_parts(P: np.ndarray, A_eq: np.ndarray | None = None) -> tuple[float, float, np.ndarray | None]:
+    """``(mu, mu_plus, kernel)``: :func:`curvature`, and what bounds an error when ``P`` is singular.
+
+    With ``Z`` an orthonormal basis of ``ker A_eq`` and ``H = Z'PZ``:
+    ``kernel`` is an orthonormal basis (``nz x k``) of the directions
+    ``Z ker(H)`` along which the minimiser is not unique (``k = 0`` when
+    ``mu > 0``), and ``mu_plus`` the smallest eigenvalue of ``H`` above the
+    rounding threshold of :func:`curvature` (``inf`` when there is none).
+    Every minimiser has the same component orthogonal to ``kernel`` (two
+    minimisers differ by a vector ``w`` with ``Pw = 0``), and for any ``z``
+    that meets the equality rows, the error of that component is at most
+    ``||P z + q + A_eq'y||_2 / mu_plus`` (only the equality rows active).
+    ``(nan, nan, None)`` for problems larger than :data:`CURVATURE_MAX_VARIABLES`.
     """
     n = P.shape[0]
     if n == 0:
-        return math.inf
+        return math.inf, math.inf, np.zeros((0, 0))
     if n > CURVATURE_MAX_VARIABLES:
-        return math.nan
+        return math.nan, math.nan, None
     H = 0.5 * (P + P.T)
+    Z = None
     if A_eq is not None and A_eq.shape[0]:
         Q, R, _ = sla.qr(A_eq.T, mode="full", pivoting=True)
         diag = np.abs(np.diag(R))
         rank = int(np.count_nonzero(diag > max(A_eq.shape) * np.finfo(float).eps * diag.max(initial=0.0)))
         if rank >= n:
-            return math.inf
+            return math.inf, math.inf, np.zeros((n, 0))
         Z = Q[:, rank:]
         H = Z.T @ H @ Z
-    w = np.linalg.eigvalsh(H)
+    w, V = np.linalg.eigh(H)
     top = max(float(w[-1]), 0.0)
-    mu = float(w[0])
-    return 0.0 if mu <= _SINGULAR_FACTOR * H.shape[0] * np.finfo(float).eps * top else mu
+    singular = w <= _SINGULAR_FACTOR * H.shape[0] * np.finfo(float).eps * top
+    mu = 0.0 if singular[0] else float(w[0])
+    mu_plus = float(w[~singular][0]) if (~singular).any() else math.inf
+    kernel = V[:, singular]
+    if Z is not None:
+        kernel = Z @ kernel
+    return mu, mu_plus, kernel
 
 
 def curvature_from_eigenvalues(eigenvalues: np.ndarray) -> float:
@@ -120,11 +152,14 @@ def kkt_residuals(P, q, A, l, u, z, y) -> tuple[float, float, float, float]:
         float(np.abs(Pz).max(initial=0.0)),
         float(np.abs(Aty).max(initial=0.0)),
     )
-    gap_u = np.where(np.isfinite(u), u - Az, 1.0)
-    gap_l = np.where(np.isfinite(l), Az - l, 1.0)
-    upper = np.where(y > 0, y * gap_u, 0.0)
-    lower = np.where(y < 0, -y * gap_l, 0.0)
+    with np.errstate(invalid="ignore"):  # NaN propagates into the result, which no test accepts
+        gap_u = np.where(np.isinf(u), 1.0, u - Az)  # an absent side; NaN stays NaN
+        gap_l = np.where(np.isinf(l), 1.0, Az - l)
+        upper = np.where(y < 0, 0.0, y * gap_u)  # NaN in y gives NaN, not 0
+        lower = np.where(y > 0, 0.0, -y * gap_l)
     comp = max(float(np.abs(upper).max(initial=0.0)), float(np.abs(lower).max(initial=0.0)))
+    if np.isnan(l).any() or np.isnan(u).any() or comp != comp:  # a NaN bound, on either side, is never passed
+        comp = float("nan")
     return stationarity, stat_scale, comp, max(1.0, float(np.abs(y).max(initial=0.0)))
 
 
@@ -137,8 +172,9 @@ def complementarity_term(A, l_clipped, u_clipped, row_norms, z, y, mu: float) ->
     ``±``:data:`~perfect_control.solvers.contract.BOUND_CLIP`, so that a
     multiplier there costs its whole weight ``|y_i| ||a_i|| / mu``. Per row
     it is the cheapest way to complementarity: drop ``y_i``, move onto the
-    side, or the bound of a nearly degenerate row. NaN in ``z`` or ``y``
-    gives NaN, which no test accepts.
+    side, or the bound of a nearly degenerate row. NaN in ``A``, ``z``,
+    ``y`` or the side a multiplier points at gives NaN, which no test
+    accepts (a NaN on the other side is the violation check's to refuse).
     """
     Az = A @ z
     gap = np.where(y > 0, u_clipped - Az, Az - l_clipped)
@@ -180,6 +216,54 @@ def residual_floor(z: np.ndarray, q: np.ndarray, y: np.ndarray, rounding: float,
     return rounding * (P_norm * zn + qn + At_norm * yn)
 
 
+def violation_floor(z_norm: float, rounding: float, A_norm: float) -> float:
+    r"""What rounding alone leaves in a computed violation of ``l <= Az <= u``, per entry.
+
+    .. math::  \delta_p = c \sqrt{k}\, \epsilon\, \|A\|_\infty \|z\|_2
+
+    (``c`` = :data:`VIOLATION_FLOOR_FACTOR`, which also covers the rounding of
+    a bound ``b ~ Az``). Why it matters: the error estimate from the KKT
+    residuals assumes a feasible point. A point that violates its active
+    rows by ``delta`` is off by up to ``delta / sigma_min(A_active)``, which
+    no residual shows: a bounded one-step QP's stage 2 was accepted 2e-5 off
+    with an estimate of 3e-10, its rows violated by 4e-8 (within the primal
+    tolerance) and an active row with a coefficient of 0.0037. So the
+    residual bound alone is trusted only for a violation within this floor;
+    beyond it the violation's effect through the active rows is added to the
+    bound, and where that is too large the error is measured (the distance
+    to the verified KKT point of the active set, which meets its rows
+    exactly).
+    """
+    return VIOLATION_FLOOR_FACTOR * rounding * A_norm * z_norm
+
+
+def violation_effect(A, l, u, z, viol: float, primal_tolerance: float, condition: float) -> float:
+    """A bound of how far a violation ``viol`` of the active rows moves ``z``: ``sqrt(m_a) viol / sigma_+ sqrt(c)``.
+
+    The active rows are the equality rows and those within
+    ``primal_tolerance * max(1, ||Az||_inf)`` of a side; ``sigma_+`` is
+    their smallest singular value above the package's rank rule (dependent
+    rows allowed: a violation of rows that ``z`` meets lies in their range).
+    For ``P = I`` (the minimum-norm stages) ``A_a^+ delta`` is the exact
+    first-order effect; ``c = max(1, lambda_max(P) / mu)`` covers a general
+    curvature. ``inf`` when the active rows vanish, NaN when ``z`` does.
+    """
+    Az = A @ z
+    if not (math.isfinite(viol) and np.isfinite(Az).all()):
+        return math.nan
+    slack = primal_tolerance * max(1.0, float(np.abs(Az).max(initial=0.0)))
+    with np.errstate(invalid="ignore"):
+        near = (l == u) | ~(Az - l > slack) | ~(u - Az > slack)  # NaN counts as near
+    rows = A[near]
+    if not rows.size:
+        return 0.0
+    s = np.linalg.svd(rows, compute_uv=False)
+    kept = s[s > max(rows.shape) * np.finfo(np.float64).eps * s[0]]
+    if not kept.size:
+        return math.inf
+    return math.sqrt(rows.shape[0]) * viol / float(kept[-1]) * math.sqrt(max(condition, 1.0))
+
+
 def stationarity_error(P, q, A, z, y, rounding: float) -> tuple[float, float]:
     """``(||r||_inf, ||r||_2 + delta_2)`` of ``r = Pz + q + A'y``, with its rounding floor ``delta_2``.
 
@@ -197,5 +281,5 @@ def stationarity_error(P, q, A, z, y, rounding: float) -> tuple[float, float]:
 def drop_absent_multipliers(y: np.ndarray, l: np.ndarray, u: np.ndarray) -> np.ndarray:
     """A copy of ``y`` without the multipliers on absent (infinite) sides: their weight moves into ``r``."""
     y = np.array(y, dtype=np.float64)
-    y[((y > 0) & ~np.isfinite(u)) | ((y < 0) & ~np.isfinite(l))] = 0.0
+    y[((y > 0) & np.isinf(u)) | ((y < 0) & np.isinf(l))] = 0.0  # NaN bounds are not absent sides: kept
     return y

@@ -22,6 +22,8 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
+from ..errors import NonFiniteError
+
 __all__ = [
     "QPProblem",
     "SolveRecord",
@@ -52,6 +54,25 @@ class QPProblem:
     def n_variables(self) -> int:
         return self.P.shape[0]
 
+    def check_finite(self, name: str = "QP") -> None:
+        """Refuse NaN or inf in ``P``, ``A``, ``q`` and NaN in ``l``, ``u`` (``NonFiniteError`` naming the part).
+
+        Such a problem can be neither solved nor checked: an infinity is
+        allowed only as an absent side of a bound.
+        """
+        parts = (("P", self.P.data), ("A", self.A.data), ("q", np.asarray(self.q, dtype=np.float64)))
+        for label, values in parts:
+            if not np.isfinite(values).all():
+                raise NonFiniteError(
+                    f"{name}: the problem's {label} holds NaN or inf; a QP needs finite matrices and a finite q "
+                    "(an absent bound, -inf in l or +inf in u, is the only infinity allowed)."
+                )
+        for label, values in (("l", self.l), ("u", self.u)):
+            if np.isnan(np.asarray(values, dtype=np.float64)).any():
+                raise NonFiniteError(
+                    f"{name}: the problem's {label} holds NaN; an absent side is -inf (l) or +inf (u)."
+                )
+
     @property
     def n_constraints(self) -> int:
         return self.A.shape[0]
@@ -69,14 +90,16 @@ class SolveRecord:
     success: whether the package accepted the answer.
     iterations: iteration count, when the solver reports one.
     objective: ``1/2 z'Pz + q'z`` at the returned point.
-    primal_residual: ``max`` violation of ``l <= A z <= u``.
-    dual_residual: the stationarity residual ``||P z + q + A' y||_inf`` — the solver's own
-        (OSQP's unscaled ``dual_res``) or computed from the returned duals; ``nan`` without duals.
+    primal_residual: ``max`` violation of ``l <= A z <= u`` at the returned point.
+    dual_residual: the stationarity residual ``||P z + q + A' y||_inf``, computed from the returned
+        point and duals (never taken from the solver's report); ``nan`` without duals.
     solve_time: wall time of the solve call, seconds (refinements and re-solves included).
     raw: the solver's raw result object, for inspection.
-    error_estimate: the error ``||z - z*||`` the residuals imply through the curvature of ``P``
-        (see :class:`~perfect_control.solvers.checks.AnswerChecker`); ``nan`` when it cannot be
-        bounded (non-unique minimiser, no duals, or a failed solve).
+    error_estimate: a bound of the error ``||z - z*||_inf`` from the residuals through the curvature of
+        ``P`` (or the measured distance to the verified KKT point of the active set; see
+        :class:`~perfect_control.solvers.checker.AnswerChecker`); for a ``P`` singular on the free
+        directions, the error of the part of ``z`` that every minimiser shares. Always finite for an
+        accepted answer; ``nan`` when it could not be bounded (the answer is then refused).
     rejection: why the package refused the answer, naming each failed check with its numbers
         (``""`` when accepted).
     """

@@ -97,10 +97,11 @@ def refine_on_active_set(
         Az = A @ z_new
         free = ~(lower | upper)
         slack = primal_tolerance * max(1.0, float(np.abs(Az).max(initial=0.0)))
-        over = free & (Az - u > slack)
-        under = free & (l - Az > slack)
+        with np.errstate(invalid="ignore"):  # written "not <=": NaN counts as a violation, never as a pass
+            over = free & ~(Az - u <= slack)
+            under = free & ~(l - Az <= slack)
         ytol = dual_tolerance * max(1.0, float(np.abs(y_new).max(initial=0.0)))
-        wrong = (lower & ~eq & (y_new > ytol)) | (upper & (y_new < -ytol))
+        wrong = (lower & ~eq & ~(y_new <= ytol)) | (upper & ~(y_new >= -ytol))
         if not (over.any() or under.any() or wrong.any()):
             y_new[(lower & ~eq & (y_new > 0)) | (upper & (y_new < 0))] = 0.0  # rounding-level wrong signs
             return KKTPoint(z_new, y_new, solves)

@@ -12,9 +12,10 @@ and otherwise the public ``OSQP.update`` / ``OSQP.solve`` are used. Both
 paths give the same answers.
 
 :func:`osqp_calls` returns one of two objects with the same three calls:
-``update(q=..., l=..., u=...)`` (``None`` keeps a vector; ``l``, ``u``
-already clipped at ``OSQP_INFTY``, as ``OSQP.update`` would clip them),
-``solve()`` and ``result() -> (x, y, info)``. On the compiled path
+``update(q=..., l=..., u=...) -> exit code`` (``None`` keeps a vector;
+``l``, ``u`` already clipped at ``OSQP_INFTY``, as ``OSQP.update`` would clip
+them; ``0`` when OSQP took the vectors, non-zero when it refused them and kept
+the previous ones), ``solve()`` and ``result() -> (x, y, info)``. On the compiled path
 ``update`` and ``solve`` are the compiled object's own functions, so a step
 pays no Python call around them.
 """
@@ -48,7 +49,7 @@ VERSION_SUPPORTED: bool = _major(getattr(osqp, "__version__", "")) == SUPPORTED_
 class CompiledCalls:
     """``update``, ``solve`` and ``result`` on the compiled solver object inside an ``osqp.OSQP``.
 
-    ``update`` is the object's ``update_data_vec``, ``solve`` its ``solve``.
+    ``update`` is the object's ``update_data_vec`` (which returns OSQP's exit code), ``solve`` its ``solve``.
     """
 
     __slots__ = ("_solver", "update", "solve")
@@ -67,15 +68,29 @@ class CompiledCalls:
 class PublicCalls:
     """``update``, ``solve`` and ``result`` through the public ``OSQP.update`` and ``OSQP.solve``."""
 
-    __slots__ = ("_osqp", "_result")
+    __slots__ = ("_osqp", "_result", "_bounds")
     direct = False
 
     def __init__(self, solver: osqp.OSQP) -> None:
         self._osqp = solver
         self._result: Any = None
+        self._bounds: tuple[np.ndarray | None, np.ndarray | None] = (None, None)
 
-    def update(self, *, q: np.ndarray | None, l: np.ndarray | None, u: np.ndarray | None) -> None:
+    def update(self, *, q: np.ndarray | None, l: np.ndarray | None, u: np.ndarray | None) -> int:
+        """``OSQP.update``, which drops OSQP's exit code: the vectors are validated here first (1 if refused).
+
+        As OSQP validates them: ``q`` finite, ``l <= u`` (a side not given is
+        compared with the last one given here, when there is one).
+        """
+        if q is not None and not np.isfinite(q).all():
+            return 1
+        lo = self._bounds[0] if l is None else l
+        hi = self._bounds[1] if u is None else u
+        if lo is not None and hi is not None and not (lo <= hi).all():  # NaN fails too
+            return 1
         self._osqp.update(q=q, l=l, u=u)
+        self._bounds = (lo, hi)
+        return 0
 
     def solve(self) -> None:
         self._result = self._osqp.solve(raise_error=False)

@@ -71,14 +71,31 @@ What OSQP's status does not guarantee, and what the adapter does about it
     ``x <- x - P^+ (P x + q)`` (``P^+`` formed once at setup), kept only if
     the point stays feasible; the status says so.
 
-A solve is judged with OSQP's own unscaled ``prim_res`` and ``dual_res`` at
-the returned point (the same quantities as the checks, without a matrix
-product per step; ``scaled_termination`` must stay off for that, otherwise
-the residuals are computed from the data).
+A solve is judged from the point OSQP returns, never from OSQP's report of
+it: the violation and the stationarity residual are computed from ``x``,
+``y`` and the current data (a few matrix-vector products per step,
+:meth:`~perfect_control.solvers.checker.AnswerChecker.quick_accept`). OSQP's
+``prim_res`` and ``dual_res`` describe the point it computed, which is not
+always the point it returns (a failed update leaves the previous problem's
+answer), so they prove nothing about the answer.
+
+Data OSQP cannot represent
+    OSQP reads a bound of magnitude ``OSQP_INFTY = 1e30`` or more as an
+    absent side and refuses a vector update with ``l > u``, printing an
+    error and keeping the *previous* vectors, so that the next solve returns
+    the previous step's answer with status "solved". Bounds are clipped at
+    ``±1e30`` only on their absent side; a lower side at or above ``1e30``,
+    an upper side at or below ``-1e30`` (e.g. an equality row ``l = u = 1e32``
+    from a state of ``1e32``), and NaN or inf in ``q`` are refused with
+    :class:`~perfect_control.errors.SolverError` naming the entry, and so is
+    any update OSQP reports as failed. The check costs nothing per step: it
+    reads OSQP's exit code of the update and looks at the data only when it
+    is not zero.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, replace
 from typing import Any
@@ -90,7 +107,7 @@ import scipy.sparse as sp
 from ..errors import InvalidParameterError, SolverError
 from .checker import AnswerChecker, Assessment
 from .checks import primal_violation
-from .contract import QPProblem, QPSolution, QPSolver, SolveRecord
+from .contract import BOUND_CLIP, QPProblem, QPSolution, QPSolver, SolveRecord
 from .kkt import KKTPoint
 from .osqp_shim import osqp_calls
 from .silence import silenced
@@ -117,6 +134,7 @@ OSQP_DEFAULTS: dict[str, Any] = {
 #: default) instead of ten: the checks, not the count, decide whether the point is accurate.
 OSQP_FIRST_PASS: dict[str, Any] = {"eps_abs": 1e-4, "eps_rel": 1e-4, "check_termination": 5, "polish_refine_iter": 3}
 
+_isfinite = math.isfinite
 _SOLVED = osqp.SolverStatus.OSQP_SOLVED
 _PRIMAL_INFEASIBLE = (osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE, osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE)
 # OSQP 1.x polish status: 1 success, 0 not performed, -1 failed, -2 linear-system error, 2 no active set.
@@ -207,7 +225,7 @@ class OSQPSolver(QPSolver):
             else None
         )
         self._accurate = {k: settings[k] for k in self.first_pass or ()}
-        self._own_residual = not settings.get("scaled_termination", False)
+        self._resend = False  # after a refused update: send every vector again, so that OSQP holds the checker's
         self._osqp = osqp.OSQP()
         self._quiet = silenced(not verbose, fds=())  # OSQP's Python build prints through sys.stdout
         try:
@@ -241,25 +259,23 @@ class OSQPSolver(QPSolver):
         """
         checker = self.checker
         checker.take(q, l, u)
-        if q is not None or l is not None or u is not None:  # l, u clipped at BOUND_CLIP = OSQP_INFTY, as OSQP does
-            self._calls.update(
-                q=q, l=None if l is None else checker.l_clipped, u=None if u is None else checker.u_clipped
-            )
-        x, y, info, elapsed = self._run()
-        if info.status_val == _SOLVED and info.status_polish == _POLISHED and self._own_residual:
+        x, y, info, elapsed = self._run((q, l, u) if q is not None or l is not None or u is not None else None)
+        polish = info.status_polish
+        if info.status_val == _SOLVED and polish != _NO_ACTIVE_SET:  # (without an active set: the Newton step)
             t0 = time.perf_counter()
-            estimate = checker.quick_accept(x, y, info.prim_res, info.dual_res)
-            if estimate is not None:  # the per-step path: a polished point that the cheap bound accepts
+            accepted = checker.quick_accept(x, y)  # from the point: OSQP's own residuals are not evidence
+            if accepted is not None:  # the per-step path: a point that the cheap bound accepts
+                estimate, violation, stationarity, objective = accepted
                 record = SolveRecord(
                     self.name,
-                    info.status,
+                    info.status if polish == _POLISHED else info.status + _POLISH_TEXT.get(polish, ""),
                     True,
                     info.iter,
-                    info.obj_val,
-                    info.prim_res,
-                    info.dual_res,
+                    objective,
+                    violation,
+                    stationarity,
                     elapsed + (time.perf_counter() - t0),
-                    {"status_val": _SOLVED, "status_polish": _POLISHED},
+                    {"status_val": _SOLVED, "status_polish": polish},
                     estimate,
                     "",
                 )
@@ -285,27 +301,74 @@ class OSQPSolver(QPSolver):
             )
         )
 
-    def _run(self) -> tuple[np.ndarray, np.ndarray, Any, float]:
-        """One OSQP solve from its current state: ``(x, y, info, seconds)``."""
+    def _update(self, q, l, u) -> None:
+        """Hand OSQP the new vectors (the checker's clipped bounds); raise if OSQP refuses them.
+
+        OSQP refuses an update it cannot represent (see the module docstring)
+        with a non-zero exit code and keeps its previous vectors; the checker
+        already holds the new ones, so the next update sends every vector.
+        """
+        checker = self.checker
+        if self._resend:
+            q, l, u = checker.q, checker.l, checker.u
+        if q is not None and not _isfinite(q.dot(q)) and not np.isfinite(q).all():  # OSQP does not check q
+            self._resend = True
+            raise SolverError(f"{self.name} refused the data of this solve: {self._unrepresentable()}")
+        code = self._calls.update(
+            q=q, l=None if l is None else checker.l_clipped, u=None if u is None else checker.u_clipped
+        )
+        self._resend = bool(code)
+        if code:
+            raise SolverError(f"{self.name} refused the data of this solve: {self._unrepresentable()}")
+
+    def _unrepresentable(self) -> str:
+        """Why OSQP refused the checker's current vectors, naming the first bad entry."""
+        checker = self.checker
+        q, l, u = checker.q, checker.l, checker.u
+        bad_q = ~np.isfinite(q)
+        if bad_q.any():
+            i = int(np.flatnonzero(bad_q)[0])
+            return (
+                f"q[{i}] = {q[i]} is not finite (the step's data overflowed: rescale the plant's units). "
+                "OSQP kept the previous problem, whose answer is not this one's."
+            )
+        with np.errstate(invalid="ignore"):
+            low = ~(l < BOUND_CLIP)  # a lower side OSQP cannot hold (NaN too)
+            high = ~(u > -BOUND_CLIP)
+        for name, mask, vec in (("l", low, l), ("u", high, u)):
+            if mask.any():
+                i = int(np.flatnonzero(mask)[0])
+                side = "lower" if name == "l" else "upper"
+                return (
+                    f"the {side} bound {name}[{i}] = {vec[i]:.3g} lies beyond OSQP's infinity ±{BOUND_CLIP:.0e}, "
+                    f"where OSQP reads a bound as absent (l = {l[i]:.3g}, u = {u[i]:.3g}), so it cannot represent "
+                    "this problem; the data are too large (e.g. a state of that size): rescale the plant's units. "
+                    "OSQP kept the previous problem, whose answer is not this one's."
+                )
+        return (
+            "OSQP's update of the vectors failed (it validates l <= u); it kept the previous problem, whose answer "
+            "is not this one's."
+        )
+
+    def _run(self, vectors: tuple | None = None) -> tuple[np.ndarray, np.ndarray, Any, float]:
+        """One OSQP solve from its current state, after the update of ``vectors`` (``(q, l, u)``, ``None`` for
+        none): ``(x, y, info, seconds)``."""
         calls = self._calls
-        with self._quiet:  # OSQP's polish prints even with verbose=False
+        with self._quiet:  # OSQP's polish prints even with verbose=False, and so does a refused update
+            if vectors is not None or self._resend:
+                self._update(*(vectors or (None, None, None)))
             t0 = time.perf_counter()
             calls.solve()
             elapsed = time.perf_counter() - t0
         x, y, info = calls.result()
         return x, y, info, elapsed
 
-    def _residuals(self, info) -> tuple[float | None, float | None]:
-        """OSQP's ``(dual_res, prim_res)`` when they are the unscaled residuals of the checks, else ``None``."""
-        return (info.dual_res, info.prim_res) if self._own_residual else (None, None)
-
     def _checked(self, x: np.ndarray, y: np.ndarray, info, elapsed: float, *, final: bool) -> _Pass:
         """Read OSQP's info, finish an unpolished optimum, check; on the final pass, recover a refused answer."""
         status_val, polish = info.status_val, info.status_polish
         solved = status_val == _SOLVED
         status = info.status + _POLISH_TEXT.get(polish, "") if solved else info.status
-        objective = info.obj_val
-        dual_res, violation = self._residuals(info)
+        objective = None  # computed from the returned point
         iterations = info.iter
         checker = self.checker
         if solved and polish == _NO_ACTIVE_SET and self._P_pinv is not None:
@@ -315,9 +378,8 @@ class OSQPSolver(QPSolver):
             refined = x - self._P_pinv @ (checker.P @ x + checker.q)
             if primal_violation(checker.A, refined, checker.l, checker.u) <= checker.primal_tolerance:
                 x, status = refined, status[:-1] + ", refined by a Newton step)"
-                objective = dual_res = violation = None  # recomputed from the data for the refined point
         t0 = time.perf_counter()
-        assessment = checker.assess(x, y, ok=solved, dual_residual=dual_res, violation=violation, refine=final)
+        assessment = checker.assess(x, y, ok=solved, refine=final)
         found = self._adopt(assessment.kkt_point)  # the checks measured x against it: take the exact point
         if found is not None:
             x, y, what, assessment = found
@@ -363,8 +425,7 @@ class OSQPSolver(QPSolver):
         iterations += info.iter
         if info.status_val == _SOLVED:
             cold = f"{status}; re-solved cold: {info.status}{_POLISH_TEXT.get(info.status_polish, '')}"
-            dual_res, violation = self._residuals(info)
-            checked = checker.assess(x_c, y_c, ok=True, dual_residual=dual_res, violation=violation)
+            checked = checker.assess(x_c, y_c, ok=True)
             found = self._adopt(checked.kkt_point)
             if found is None and checked.accepted:
                 return x_c, y_c, cold, iterations, checked
