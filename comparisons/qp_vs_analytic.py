@@ -13,7 +13,10 @@ What is expected of each formulation is data (:data:`EXPECTED`, :data:`STRICT`),
 with the reason:
 
 - ``min-norm``: equal to the law (``||u - u_law|| <= tolerance``);
-- ``normal-equations``: equal to the law (its rows are dependent);
+- ``normal-equations``: equal to the law in exact arithmetic (its rows are
+  dependent, and ``M'M`` squares the conditioning): "agrees", or
+  "formulation loses accuracy" where its own error bound exceeds the
+  tolerance (the near-rank-deficient plant);
 - ``least-squares``: the same cost (``du`` in ``ker(CB)``: "not minimum-norm"),
   or equal to the law by chance (its Hessian is singular);
 - ``tikhonov``: within the bias bound ``eps ||r|| / sigma_r^3`` plus the
@@ -49,6 +52,7 @@ from perfect_control import PerfectControl, Plant, paper_example, rank_factoriza
 from perfect_control.analysis.agreement import (
     AGREES,
     DISAGREES,
+    FORMULATION_LOSES_ACCURACY,
     NOT_MINIMUM_NORM,
     AgreementRow,
     AgreementTolerance,
@@ -106,20 +110,22 @@ EXPECTED: dict[str, Expectation] = {
         reason="min ||u||^2 s.t. G u = F^+ r has independent rows and the unique solution M^+ r",
     ),
     "normal-equations": Expectation(
-        "= law",
-        frozenset({AGREES}),
+        "= law, unless its bound says not",
+        frozenset({AGREES, FORMULATION_LOSES_ACCURACY}),
         rejected_ok=True,
-        reason="M'M u = M'r has the same unique minimum-norm solution, but rank M < nu dependent rows",
+        reason="M'M u = M'r has the same unique minimum-norm solution in exact arithmetic, but rank M < nu "
+        "dependent rows and cond(M)^2: where the formulation's own error bound exceeds the tolerance the answer "
+        "is not called the law's",
     ),
     "least-squares": Expectation(
         "same cost, du in ker(CB)",
-        frozenset({AGREES, NOT_MINIMUM_NORM}),
+        frozenset({AGREES, NOT_MINIMUM_NORM, FORMULATION_LOSES_ACCURACY}),
         rejected_ok=True,
         reason="a singular Hessian M'M: any minimiser (same y(k+d)), not the minimum-norm one in general",
     ),
     "tikhonov": Expectation(
         "|du| <= eps |r|/sigma_r^3",
-        frozenset({AGREES, DISAGREES}),
+        frozenset({AGREES, DISAGREES, FORMULATION_LOSES_ACCURACY}),
         rejected_ok=True,
         reason="(M'M + eps I)^-1 M'r is off M^+ r by at most eps ||r|| / sigma_r^3",
     ),

@@ -31,6 +31,13 @@ Verdicts, decided per controller from an :class:`AgreementTolerance` (data):
     not the above, but the part of ``du`` in ``range(M^T)`` is within
     ``range_tol`` and the cost equals the law's within ``cost_tol``: ``du``
     lies in ``ker(CB)``.
+``"formulation loses accuracy"``
+    the controller reports an own error bound of its formulation
+    (``last_step.formulation_error_bound``, as
+    :class:`~perfect_control.qp.one_step.OneStepQP` does) above the ``du``
+    tolerance: then its answers are not called the law's even when they
+    measured within the tolerance (``"agrees"`` or ``"not minimum-norm"``
+    otherwise). The row's ``formulation_error_bound`` and ``note`` say by how much.
 ``"disagrees"``
     anything else that the controller returned.
 ``"rejected"``
@@ -90,6 +97,7 @@ from .verdicts import (
     AGREES,
     DISAGREES,
     FAILED,
+    FORMULATION_LOSES_ACCURACY,
     NOT_MINIMUM_NORM,
     REJECTED,
     VERDICTS,
@@ -100,6 +108,7 @@ from .verdicts import (
 __all__ = [
     "AGREES",
     "NOT_MINIMUM_NORM",
+    "FORMULATION_LOSES_ACCURACY",
     "DISAGREES",
     "REJECTED",
     "FAILED",
@@ -124,6 +133,13 @@ class _Question:
 
 class _Stopped(Exception):
     """Raised by a probe to end a closed-loop run after the controller raised."""
+
+
+def _formulation_bound_of(controller: Any) -> float | None:
+    """The controller's own formulation error bound of its latest answer (``last_step``), or ``None``."""
+    step = getattr(controller, "last_step", None)
+    bound = getattr(step, "formulation_error_bound", None)
+    return float(bound) if isinstance(bound, (int, float)) else None
 
 
 def _record_of(controller: Any) -> Any:
@@ -172,6 +188,7 @@ class _Probe:
         self.answers: list[np.ndarray] = []
         self.times: list[float] = []
         self.records: list[Any] = []
+        self.bounds: list[float | None] = []
         self.error: BaseException | None = None
         self.error_verdict = ""
         self._u_shape = (plant.nu,)
@@ -198,6 +215,7 @@ class _Probe:
         self.answers.append(u)
         self.times.append(elapsed)
         self.records.append(_record_of(self.controller))
+        self.bounds.append(_formulation_bound_of(self.controller))
         return u
 
     def _stop(self, exc: BaseException, verdict: str):
@@ -282,11 +300,15 @@ def _row(
     cost_difference = float(dcost[np.argmax(np.abs(dcost))]) if k else float("nan")
     u_scale = _nanmax(np.linalg.norm(u_ref, axis=1))
     max_r = _nanmax(np.linalg.norm(y_ref - f, axis=1))
+    bounds = [b for b in probe.bounds if b is not None]
+    bound = (float("nan") if any(b != b for b in bounds) else max(bounds)) if bounds else None
+    note = ""
     if probe.error is not None:
         verdict = probe.error_verdict
         message = f"{type(probe.error).__name__}: {probe.error}"
     else:
         verdict = tolerance.verdict(max_du, max_du_range, cost_difference, u_scale, max_r**2)
+        verdict, note = tolerance.formulation_verdict(verdict, bound, u_scale)
         message = ""
     times = np.array(probe.times)
     return AgreementRow(
@@ -310,6 +332,8 @@ def _row(
         iterations=_max_iterations(probe.records),
         message=message,
         failed_step=k if probe.error is not None else None,
+        formulation_error_bound=bound,
+        note=note,
     )
 
 

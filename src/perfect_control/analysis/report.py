@@ -64,6 +64,12 @@ class AgreementRow:
         For a rejected or failed controller: the exception type and message.
     failed_step:
         The step at which it was rejected or failed, or ``None``.
+    formulation_error_bound:
+        The largest own error bound of the controller's formulation over the
+        compared answers (``OneStepQP.last_step``), ``None`` when it reports none.
+    note:
+        ``"formulation loses accuracy: bound X > tolerance Y"`` when that bound
+        exceeds the ``du`` tolerance ("" otherwise).
     """
 
     controller: str
@@ -86,6 +92,8 @@ class AgreementRow:
     iterations: int | None
     message: str
     failed_step: int | None
+    formulation_error_bound: float | None = None
+    note: str = ""
 
     @property
     def answered(self) -> bool:
@@ -195,11 +203,12 @@ class AgreementReport:
         return heads, body
 
     def _notes(self) -> list[str]:
-        return [
+        notes = [
             f"{row.controller}: {row.verdict} at step {row.failed_step}: {row.message}"
             for row in self.rows
             if row.message
         ]
+        return notes + [f"{row.controller}: {row.note}" for row in self.rows if row.note]
 
     def __str__(self) -> str:
         lines = [self.header(), format_table(*self._table_cells())]

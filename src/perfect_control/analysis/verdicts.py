@@ -4,6 +4,11 @@
   its measured differences (the mathematics is in :mod:`perfect_control.analysis.agreement`):
   ``"agrees"``, ``"not minimum-norm"``, ``"disagrees"``; a controller that
   raised is ``"rejected"`` (``SolverError``) or ``"failed"`` (anything else).
+  A controller whose formulation's own error bound exceeds the tolerance
+  (a one-step QP in the normal equations on an ill-conditioned ``CB``) is
+  never said to agree: its row is ``"formulation loses accuracy"`` instead of
+  ``"agrees"`` or ``"not minimum-norm"``, whatever was measured
+  (:meth:`AgreementTolerance.formulation_verdict`).
 - :class:`Expectation` says which verdicts a comparison accepts of one
   controller, and why; :meth:`Expectation.judge` gives pass / rejected / fail.
 - :class:`Check` is one expectation of a comparison program, checked: what
@@ -32,6 +37,7 @@ from ..errors import InvalidParameterError
 __all__ = [
     "AGREES",
     "NOT_MINIMUM_NORM",
+    "FORMULATION_LOSES_ACCURACY",
     "DISAGREES",
     "REJECTED",
     "FAILED",
@@ -45,11 +51,12 @@ __all__ = [
 
 AGREES = "agrees"
 NOT_MINIMUM_NORM = "not minimum-norm"
+FORMULATION_LOSES_ACCURACY = "formulation loses accuracy"
 DISAGREES = "disagrees"
 REJECTED = "rejected"
 FAILED = "failed"
 #: Every verdict a row can carry, from best to worst.
-VERDICTS: tuple[str, ...] = (AGREES, NOT_MINIMUM_NORM, DISAGREES, REJECTED, FAILED)
+VERDICTS: tuple[str, ...] = (AGREES, NOT_MINIMUM_NORM, FORMULATION_LOSES_ACCURACY, DISAGREES, REJECTED, FAILED)
 
 
 @dataclass(frozen=True)
@@ -121,6 +128,24 @@ class AgreementTolerance:
         if max_du_range <= self.range_threshold(u_scale) and abs(cost_difference) <= self.cost_threshold(cost_scale):
             return NOT_MINIMUM_NORM
         return DISAGREES
+
+    def formulation_verdict(self, verdict: str, bound: float | None, u_scale: float) -> tuple[str, str]:
+        """The verdict once the formulation's own error bound is known, and the note that says why.
+
+        ``bound`` is the largest ``formulation_error_bound`` of the compared
+        answers (``None``: the controller reports none). When it exceeds the
+        ``du`` threshold (or is NaN), an answer cannot be certified as the
+        law's however close it was measured: ``"agrees"`` and ``"not
+        minimum-norm"`` become ``"formulation loses accuracy"``; a
+        ``"disagrees"`` stays, with the same note.
+        """
+        threshold = self.u_threshold(u_scale)
+        if bound is None or bound <= threshold:
+            return verdict, ""
+        note = f"formulation loses accuracy: bound {bound:.2g} > tolerance {threshold:.2g}"
+        if verdict in (AGREES, NOT_MINIMUM_NORM):
+            return FORMULATION_LOSES_ACCURACY, note
+        return verdict, note
 
     def describe(self) -> str:
         """One line: the three thresholds."""

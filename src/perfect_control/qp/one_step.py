@@ -6,11 +6,22 @@ At every step the controller solves
 
 in one of the formulations of :mod:`perfect_control.qp.one_step_problem`, with a solver of
 :mod:`perfect_control.solvers`, optionally under input bounds. Without bounds
-``"min-norm"`` and ``"normal-equations"`` reproduce the closed-form law
-``u = (CB)^+ [y_ref - f]`` of :class:`~perfect_control.core.law.PerfectControl`;
+``"min-norm"`` reproduces the closed-form law ``u = (CB)^+ [y_ref - f]`` of
+:class:`~perfect_control.core.law.PerfectControl` (to the solver's accuracy);
+``"normal-equations"`` does so in exact arithmetic only: ``M'M`` squares the
+conditioning, and its answer is the law's only to within its formulation
+error bound (``~ eps cond(CB)^2 ||u||`` plus the rows' residual over
+``sigma_r^2``), which can be far above the solver's error estimate;
 ``"tikhonov"`` is biased by at most ``eps ||r|| / sigma_r^3``;
 ``"least-squares"`` gives the same ``y(k+d)`` but, when ``CB`` is rank
 deficient, an input that differs from the law by a vector of ``ker CB``.
+
+Each answer's two errors are reported apart (:attr:`OneStepQP.last_step`, a
+:class:`OneStepAnswer`): the solver's ``error_estimate`` (of the QP as posed,
+from its record) and the formulation's ``formulation_error_bound`` (of what is
+posed against the law; :meth:`~perfect_control.qp.one_step_problem.OneStepProblem.formulation_error_bound`).
+The agreement reports of :mod:`perfect_control.analysis` never call an answer
+the law's when the latter exceeds their tolerance.
 
 Everything is set up at construction (QP matrices, solver workspaces); a step
 validates ``x``, ``u_past`` and ``y_ref``, forms ``p = [x; vec(u_past);
@@ -22,6 +33,8 @@ started).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from .._validation import as_solver_options
@@ -30,9 +43,44 @@ from ..core.plant import Plant, as_plant
 from ..errors import SolverError
 from ..solvers import available_solvers, make_solver
 from ..solvers.contract import QPSolver, SolveRecord
-from .one_step_problem import DEFAULT_TIKHONOV_EPS, FORMULATIONS, OneStepProblem, build_one_step_qp
+from .one_step_problem import (
+    DEFAULT_TIKHONOV_EPS,
+    FORMULATION_ERROR,
+    FORMULATIONS,
+    OneStepProblem,
+    build_one_step_qp,
+)
 
-__all__ = ["OneStepQP", "one_step_combinations"]
+__all__ = ["OneStepQP", "OneStepAnswer", "one_step_combinations"]
+
+
+@dataclass(frozen=True)
+class OneStepAnswer:
+    """One step of a :class:`OneStepQP`: the input and its two errors, reported apart.
+
+    Attributes
+    ----------
+    u:
+        The input returned.
+    records:
+        The solver's records, one per stage.
+    error_estimate:
+        The solver's error: the largest ``error_estimate`` of the stages'
+        records (of the QP as posed).
+    formulation_error_bound:
+        The formulation's error: how far the exact answer of the QP as posed
+        in floating point is from the law (see
+        :meth:`~perfect_control.qp.one_step_problem.OneStepProblem.formulation_error_bound`;
+        0 for ``"min-norm"`` without bounds).
+    formulation_bound_reason:
+        What that bound is made of (:data:`~perfect_control.qp.one_step_problem.FORMULATION_ERROR`).
+    """
+
+    u: np.ndarray
+    records: tuple
+    error_estimate: float
+    formulation_error_bound: float
+    formulation_bound_reason: str
 
 
 def one_step_combinations(solvers: list[str] | None = None) -> list[tuple[str, str]]:
@@ -79,6 +127,8 @@ class OneStepQP:
         One set-up solver per stage.
     last_records:
         The records of the last step, one per stage (two when lexicographic).
+    last_step:
+        The last answer with its solver error and formulation error (:class:`OneStepAnswer`).
     history:
         ``last_records`` of every step so far (failed steps included).
 
@@ -124,6 +174,10 @@ class OneStepQP:
         self._inputs = StepInputBuffer(plant)
         self._bounded = self.problem.bounded
         self._lo, self._hi = self.problem.u_min, self.problem.u_max
+        # what last_step needs: the answer, and p where the formulation's bound depends on ||r||
+        self._exact_formulation = formulation == "min-norm" and not self._bounded
+        self._last_u: np.ndarray | None = None
+        self._last_p: np.ndarray | None = None
 
     # ------------------------------------------------------------ the step
     def control(self, x, u_past=None, y_ref=None) -> np.ndarray:
@@ -167,6 +221,9 @@ class OneStepQP:
             self.history.append(records)
         if self._bounded:  # the accepted violation (<= primal tolerance) is removed, so bounds hold exactly
             z = np.clip(z, self._lo, self._hi)
+        self._last_u = z
+        if not self._exact_formulation:
+            self._last_p = p.copy()
         return z
 
     def _failed(self, exc: SolverError, stage: int, *done: SolveRecord) -> SolverError:
@@ -184,6 +241,26 @@ class OneStepQP:
     def last_record(self) -> SolveRecord | None:
         """The record of the last solve of the last step (stage 2 when lexicographic)."""
         return self.last_records[-1] if self.last_records else None
+
+    @property
+    def last_step(self) -> OneStepAnswer | None:
+        """The last answer, its solver error and its formulation error, apart (``None`` before the first).
+
+        Computed when asked for, so a step costs nothing for it.
+        """
+        if self._last_u is None or not self.last_records:
+            return None
+        records = self.last_records
+        estimate = max((r.error_estimate for r in records), default=float("nan"))
+        problem = self.problem
+        if self._exact_formulation:
+            bound = 0.0
+        else:
+            r_norm = float(np.linalg.norm(problem.residual(self._last_p)))
+            violation = max((r.primal_residual for r in records), default=0.0)
+            bound = problem.formulation_error_bound(self._last_u, r_norm, violation)
+        reason = FORMULATION_ERROR[self.formulation]
+        return OneStepAnswer(self._last_u, records, float(estimate), float(bound), reason)
 
     @property
     def last_solve_time(self) -> float:

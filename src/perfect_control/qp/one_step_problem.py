@@ -27,14 +27,20 @@ formulations are (all in OSQP's form ``min 1/2 z'Pz + q'z, l <= Az <= u``,
     solutions of ``G u = F^+ r``; the rows of ``G`` are independent. The
     unique solution is ``G^T (G G^T)^{-1} F^+ r = M^+ r``: the law, exactly.
 ``"normal-equations"``
-    ``min 1/2 ||u||^2  s.t.  M^T M u = M^T r``. Same solution, but the
-    ``nu`` equality rows have rank ``rank M``: dependent rows, which some
-    solvers reject.
+    ``min 1/2 ||u||^2  s.t.  M^T M u = M^T r``. In exact arithmetic the same
+    solution, but the ``nu`` equality rows have rank ``rank M`` (dependent
+    rows, which some solvers reject), and ``M^T M`` squares the conditioning:
+    the QP is solved as posed, and what is posed is not the law to
+    ``eps cond(M)^2`` (forming ``M^T M``, ``M^T r`` in floating point) plus
+    ``rho / sigma_r^2`` (the rows met to a residual ``rho``). On a plant with
+    ``sigma_min / sigma_max(CB) = 1e-4`` qpOASES's and Clarabel's answers were
+    ``4e-5`` and ``1.5e-4`` off the law (``|u| ~ 1e4``) with a solver error
+    estimate (of the QP as posed) of 0. See :meth:`OneStepProblem.formulation_error_bound`.
 ``"tikhonov"``
     ``min ||M u - r||^2 + eps ||u||^2``: strongly convex, solution
     ``(M^T M + eps I)^{-1} M^T r``, which is off the law by at most
     ``eps ||r|| / sigma_r^3`` (``sigma_r`` the smallest non-zero singular
-    value of ``M``).
+    value of ``M``); its Hessian ``M^T M + eps I`` squares the conditioning too.
 ``"least-squares"``
     ``min ||M u - r||^2`` as it stands: singular Hessian ``M^T M``; a solver
     returns *a* minimiser (same ``M u``, hence the same ``y(k+d)``), which in
@@ -70,6 +76,7 @@ from .prediction import PredictionModel
 
 __all__ = [
     "FORMULATIONS",
+    "FORMULATION_ERROR",
     "DEFAULT_TIKHONOV_EPS",
     "ParametricQP",
     "OneStepProblem",
@@ -80,9 +87,21 @@ __all__ = [
 #: The formulations of the one-step problem and what each one shows.
 FORMULATIONS: dict[str, str] = {
     "min-norm": "min ||u||^2 s.t. G u = F^+ r (independent rows): the law exactly",
-    "normal-equations": "min ||u||^2 s.t. M'M u = M'r (dependent rows): the law, if the solver accepts it",
+    "normal-equations": "min ||u||^2 s.t. M'M u = M'r (dependent rows): the law in exact arithmetic, "
+    "off it by its formulation error bound in floating point (cond(M)^2)",
     "tikhonov": "min ||Mu - r||^2 + eps ||u||^2: off the law by at most eps ||r|| / sigma_r^3",
     "least-squares": "min ||Mu - r||^2 (singular Hessian): same y(k+d), u not unique",
+}
+
+#: What each formulation's own error against the law is, beyond the solver's (the terms of
+#: :meth:`OneStepProblem.formulation_error_bound`; ``g = (ny + nu) eps`` the rounding of a product of M').
+FORMULATION_ERROR: dict[str, str] = {
+    "min-norm": "none beyond the solver's: G and F^+ come from the SVD of M, backward stable like the law's M^+ "
+    "(with bounds: stage 1 is a least-squares QP, g (s1^2 |u| + s1 |r|) / s_r^2)",
+    "normal-equations": "(sqrt(nu) rho + g (s1^2 |u| + s1 |r|)) / s_r^2 + |u's part in ker M|: M'M and M'r formed "
+    "in floating point, the rows met to a residual rho, amplified by 1 / s_r^2",
+    "tikhonov": "eps |u| / s_r^2 (the bias) + g (s1^2 |u| + s1 |r|) / lambda_min(M'M + eps I)",
+    "least-squares": "g (s1^2 |u| + s1 |r|) / s_r^2 on the part of u in range(M') (u itself is not unique)",
 }
 
 #: Default Tikhonov weight: small against the singular values of the paper's
@@ -148,6 +167,61 @@ class OneStepProblem:
     def residual(self, p: np.ndarray) -> np.ndarray:
         """``r = y_ref(k+d) - f(k) = W p``."""
         return self.residual_map @ p
+
+    @property
+    def singular_values(self) -> np.ndarray:
+        """The singular values of ``M`` counted in its rank, largest first (``F = U_r S_r``)."""
+        return np.linalg.norm(self.F, axis=0)
+
+    def formulation_error_bound(self, u: np.ndarray, r_norm: float, violation: float) -> float:
+        """A bound of how far the formulation's exact answer, in floating point, is from the law's.
+
+        The solver's error (its ``error_estimate``) is about the QP as posed;
+        this is the error of what is posed. With ``s1 >= ... >= s_r`` the
+        singular values of ``M`` counted in its rank, ``g = (ny + nu) eps``
+        (the rounding of a product of ``M'`` with ``M`` or ``r``), ``u`` the
+        answer, ``r_norm = ||r||`` and ``violation`` the largest violation of
+        the QP's rows at the answer (the stage's ``primal_residual``):
+
+        - ``"min-norm"``: 0 (``G``, ``F^+`` from the SVD, backward stable as
+          the law's ``M^+``); with bounds the stage-1 least-squares term below;
+        - ``"normal-equations"``: ``(sqrt(nu) violation + g (s1^2 ||u|| +
+          s1 ||r||)) / s_r^2`` plus ``||(I - G'G) u||``, the part of ``u`` in
+          ``ker M`` (the law has none; dependent rows formed in floating
+          point can put some there). ``M'M u = M'r`` is ``M'M`` perturbed by
+          ``g s1^2`` and ``M'r`` by ``g s1 ||r||``, and a residual of the
+          rows moves ``u`` in ``range(M')`` by itself over ``s_r^2``: the
+          conditioning is squared, about ``eps cond(M)^2 ||u||``;
+        - ``"tikhonov"``: the bias ``eps_w ||u|| / s_r^2`` (exactly
+          ``eps_w / s_i^2`` times the answer's component along ``v_i``; at most
+          ``eps_w ||r|| / s_r^3``) plus ``g (s1^2 ||u|| + s1 ||r||) /
+          lambda_min(M'M + eps_w I)``;
+        - ``"least-squares"``: ``g (s1^2 ||u|| + s1 ||r||) / s_r^2``, for the
+          part of ``u`` in ``range(M')`` (``u`` itself is not unique).
+
+        Terms of first order in ``eps``: "about", not a rigorous enclosure.
+        With input bounds the reference is the lexicographic solution, not
+        the law. ``nan`` when ``violation`` is.
+        """
+        s = self.singular_values
+        if not s.size:  # rank 0: every formulation gives u = 0, as the law
+            return 0.0 if violation == violation else float("nan")
+        nu, ny = self.M.shape[1], self.M.shape[0]
+        g = (ny + nu) * np.finfo(np.float64).eps
+        s1, sr = float(s[0]), float(s[-1])
+        u_norm = float(np.linalg.norm(u))
+        formation = g * (s1 * s1 * u_norm + s1 * r_norm)
+        f = self.formulation
+        if f == "tikhonov":
+            lam = sr * sr + self.eps if s.size == nu else self.eps
+            return self.eps * u_norm / (sr * sr) + formation / lam + 0.0 * violation
+        if f == "least-squares":
+            return formation / (sr * sr) + 0.0 * violation
+        stage1 = formation / (sr * sr) if self.lexicographic else 0.0  # the bounded least-squares stage
+        if f == "min-norm":
+            return stage1 + 0.0 * violation
+        kernel = float(np.linalg.norm(u - self.G.T @ (self.G @ u))) if s.size < nu else 0.0
+        return stage1 + (np.sqrt(nu) * violation + formation) / (sr * sr) + kernel
 
 
 def input_bounds(u_min, u_max, nu: int) -> tuple[np.ndarray, np.ndarray]:
