@@ -353,7 +353,7 @@ def one_step_case(label: str, plant: pc.Plant, x0: np.ndarray, steps: int, quick
 
     def package(solver: str) -> Callable[[], object]:
         def build():
-            return OneStepQP(plant, "min-norm", solver=solver)
+            return OneStepQP(plant, "min-norm", solver=solver, keep_history=True)  # its iterations, for the note
 
         return build
 

@@ -135,7 +135,7 @@ def _rel_err(u, u_law) -> float:
 # ------------------------------------------------------------------ min-norm with OSQP: the issue's claim
 @pytest.mark.parametrize(("label", "plant", "x0", "y_ref"), [*_paper_runs(), *_random_runs()])
 def test_min_norm_osqp_equals_the_law_over_closed_loop_runs(label, plant, x0, y_ref):
-    qp = OneStepQP(plant, "min-norm", "osqp")
+    qp = OneStepQP(plant, "min-norm", "osqp", keep_history=True)
     traj, u_law = _run(qp, plant, x0, y_ref)
     assert np.abs(traj.u - u_law).max() <= TOL["osqp"] * max(1.0, np.abs(u_law).max()), label
     # and the whole trajectory is the law's
@@ -299,7 +299,7 @@ def _bounded_case(name):
 @pytest.mark.parametrize("solver", SOLVERS)
 def test_bounded_min_norm_is_the_lexicographic_solution_and_respects_the_bounds(solver, name):
     plant, x0, y_ref, lo, hi = _bounded_case(name)
-    qp = OneStepQP(plant, "min-norm", solver, u_min=lo, u_max=hi)
+    qp = OneStepQP(plant, "min-norm", solver, u_min=lo, u_max=hi, keep_history=True)
     try:
         traj = simulate(plant, qp, x0, STEPS, y_ref=y_ref)
     except SolverError as exc:
@@ -394,7 +394,7 @@ def test_inputs_are_validated_like_the_law():
 
 def test_records_are_kept_per_step():
     plant, x0 = paper_example("B")
-    qp = OneStepQP(plant, u_min=-0.5, u_max=0.5)
+    qp = OneStepQP(plant, u_min=-0.5, u_max=0.5, keep_history=True)
     simulate(plant, qp, x0, 4, y_ref=np.ones(plant.ny))
     assert len(qp.history) == 4 and qp.last_records == qp.history[-1]
     assert qp.last_record is qp.last_records[-1] and len(qp.last_records) == 2
@@ -409,10 +409,28 @@ def test_records_are_kept_per_step():
     assert quiet.history == [] and quiet.last_record is not None
 
 
+def test_the_history_is_off_by_default_and_can_be_bounded():
+    """The history used to be on by default and unbounded (+62 MB over 1e5 steps of example C)."""
+    plant, x0 = paper_example("C")
+    default = OneStepQP(plant)
+    simulate(plant, default, x0, 5)
+    assert not default.keep_history and len(default.history) == 0  # old code: 5
+    assert default.last_records and default.last_step is not None  # the last step is still reported
+    bounded = OneStepQP(plant, keep_history=3)
+    simulate(plant, bounded, x0, 7)
+    assert len(bounded.history) == 3 and bounded.history[-1] == bounded.last_records
+    everything = OneStepQP(plant, keep_history=True)
+    simulate(plant, everything, x0, 7)
+    assert len(everything.history) == 7
+    for bad in (0, -2, 1.5, "all", None):
+        with pytest.raises(InvalidParameterError, match="keep_history"):
+            OneStepQP(plant, keep_history=bad)
+
+
 def test_a_failed_solve_raises_with_its_record_and_is_kept():
     plant, x0 = paper_example("C")
     starved = {"max_iter": 1, "polishing": False}
-    qp = OneStepQP(plant, solver_options=starved)
+    qp = OneStepQP(plant, solver_options=starved, keep_history=True)
     with pytest.raises(SolverError) as info:
         qp.control(x0, None, [1.0, 2.0, 3.0])
     assert "min-norm" in str(info.value) and "osqp" in str(info.value)

@@ -33,6 +33,8 @@ started).
 
 from __future__ import annotations
 
+import numbers
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,7 +42,7 @@ import numpy as np
 from .._validation import as_solver_options
 from ..core._step_inputs import StepInputBuffer
 from ..core.plant import Plant, as_plant
-from ..errors import SolverError
+from ..errors import InvalidParameterError, SolverError
 from ..solvers import available_solvers, make_solver
 from ..solvers.contract import QPSolver, SolveRecord
 from .one_step_problem import (
@@ -83,6 +85,18 @@ class OneStepAnswer:
     formulation_bound_reason: str
 
 
+def _history(keep_history) -> tuple[bool, list | deque]:
+    """``(keep, container)`` for the ``keep_history`` argument (see :class:`OneStepQP`)."""
+    if isinstance(keep_history, (bool, np.bool_)):
+        return bool(keep_history), []
+    if isinstance(keep_history, numbers.Integral) and keep_history >= 1:
+        return True, deque(maxlen=int(keep_history))
+    raise InvalidParameterError(
+        f"keep_history must be False (no history, the default), True (every step) or an integer n >= 1 (the last "
+        f"n steps), got {keep_history!r} of type {type(keep_history).__name__}."
+    )
+
+
 def one_step_combinations(solvers: list[str] | None = None) -> list[tuple[str, str]]:
     """Every ``(formulation, solver)`` pair, over :func:`~perfect_control.solvers.available_solvers` by default."""
     names = available_solvers() if solvers is None else list(solvers)
@@ -117,7 +131,11 @@ class OneStepQP:
     verbose:
         Let the solver print.
     keep_history:
-        Append every step's records to :attr:`history`.
+        Keep the records of past steps in :attr:`history`: ``False``
+        (default) keeps none (:attr:`last_records` and :attr:`last_step` still
+        hold the last step's), ``True`` every step's (about 0.6 kB a step: 60 MB
+        over 1e5 steps on example C, which is why it is not the default), an
+        integer ``n >= 1`` the last ``n`` steps' (a ``collections.deque``).
 
     Attributes
     ----------
@@ -130,7 +148,9 @@ class OneStepQP:
     last_step:
         The last answer with its solver error and formulation error (:class:`OneStepAnswer`).
     history:
-        ``last_records`` of every step so far (failed steps included).
+        ``last_records`` of past steps (failed steps included), as
+        ``keep_history`` says: empty by default, a list of all, or a
+        ``deque`` of the last ``n``.
 
     Raises
     ------
@@ -157,7 +177,7 @@ class OneStepQP:
         eps: float = DEFAULT_TIKHONOV_EPS,
         tol: float | None = None,
         verbose: bool = False,
-        keep_history: bool = True,
+        keep_history: bool | int = False,
     ) -> None:
         self.plant = plant = as_plant(plant)
         self.formulation = formulation
@@ -168,9 +188,8 @@ class OneStepQP:
             make_solver(solver, stage.problem, options, verbose) for stage in self.problem.stages
         )
         self._updates = tuple(stage.updates for stage in self.problem.stages)
-        self.keep_history = bool(keep_history)
+        self.keep_history, self.history = _history(keep_history)
         self.last_records: tuple[SolveRecord, ...] = ()
-        self.history: list[tuple[SolveRecord, ...]] = []
         self._inputs = StepInputBuffer(plant)
         self._bounded = self.problem.bounded
         self._lo, self._hi = self.problem.u_min, self.problem.u_max
