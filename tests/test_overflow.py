@@ -76,3 +76,15 @@ def test_simulate_batch_raises_where_simulate_does_naming_the_run():
         simulate_batch(plant, law, x0s, 20)
     ok = simulate_batch(plant, law, x0s[[0, 2]], 20)  # the finite runs alone are returned
     assert np.isfinite(ok.x).all() and np.isfinite(ok.u).all()
+
+
+def test_diagnose_of_a_plant_with_entries_of_1e200_decides_controllability_without_overflow():
+    rng = np.random.default_rng(3)
+    A, B, C = 0.5 * rng.standard_normal((3, 3)), rng.standard_normal((3, 1)), rng.standard_normal((1, 3))
+    K = np.hstack([B, A @ B, A @ A @ B])  # numpy's rank of the unscaled controllability matrix: the oracle
+    assert np.linalg.matrix_rank(K) == 3
+    big = Plant(A * 1e200, B, C).diagnose()  # A^2 B overflows: old code refused it ("M must be finite")
+    assert big.controllable and big.rank_CB == 1
+    # B alone has rank n = 2, but A B is 1e200 times larger: old code called the plant uncontrollable
+    plant, _ = paper_example("C")
+    assert Plant(np.full((2, 2), 1e200), plant.B, plant.C).diagnose().controllable

@@ -16,7 +16,9 @@ from perfect_control import (
     MPC,
     OneStepQP,
     PerfectControl,
+    Plant,
     PredictionModel,
+    available_solvers,
     make_solver,
     paper_example,
     simulate,
@@ -32,6 +34,7 @@ from perfect_control.errors import (
     NonFiniteError,
     NonFiniteSettingError,
     PerfectControlError,
+    SolverError,
 )
 from perfect_control.mpc.problem import condensed_qp, mpc_bounds, mpc_weights, sparse_qp
 from perfect_control.qp.one_step_problem import build_one_step_qp, input_bounds
@@ -58,6 +61,63 @@ def solver(options):
 def as_kwargs(make):
     """A row's callable taking one dict of keyword arguments."""
     return lambda kwargs: make(**kwargs)
+
+
+def named_solver(name):
+    """A row's callable: ``make_solver(name, ...)`` of the one-step QP with the options given."""
+    return lambda options: make_solver(name, build_one_step_qp(PLANT).stages[0].problem, options)
+
+
+def masked(values, mask):
+    return np.ma.masked_array(np.asarray(values, dtype=float), mask=mask)
+
+
+class _Raising:
+    """OSQP's per-step calls, with a solve that raises the library's own exception."""
+
+    direct = True
+
+    def __init__(self, calls, exc):
+        self._calls, self._exc = calls, exc
+
+    def update(self, **vectors):
+        return self._calls.update(**vectors)
+
+    def solve(self):
+        raise self._exc
+
+    def result(self):
+        return self._calls.result()
+
+
+def raising_mid_loop(exc):
+    """A OneStepQP whose OSQP raises ``exc`` at the third step of a closed loop."""
+    qp = OneStepQP(PLANT)
+    simulate(PLANT, qp, X0, 2)
+    qp.solvers[0]._calls = _Raising(qp.solvers[0]._calls, exc)
+    return simulate(PLANT, qp, X0, 3)
+
+
+def raising_backend(name):
+    """A solver of the family ``name`` whose backend call raises the exception given (qpsolvers, CasADi)."""
+
+    def make(exc):
+        solver = named_solver(name)(None)
+        if name.startswith("casadi"):
+            solver._conic = lambda **_: (_ for _ in ()).throw(exc)
+        else:
+            import qpsolvers
+
+            original = qpsolvers.solve_problem
+            qpsolvers.solve_problem = lambda *a, **k: (_ for _ in ()).throw(exc)
+            try:
+                return solver.solve()
+            finally:
+                qpsolvers.solve_problem = original
+        return solver.solve()
+
+    return make
+
 
 
 NAN_FOUR = [0.1, np.nan, 0.1, 0.1]
@@ -157,6 +217,65 @@ ROWS = [
     ("options/text/MPC", as_kwargs(mpc), dict(solver_options="fast"), InvalidTypeError, ["solver_options", "str"]),
     ("options/key/MPC", as_kwargs(mpc), dict(solver_options={1: 2}), InvalidTypeError, ["solver_options", "key 1"]),
     ("options/pairs/make_solver", solver, [("max_iter", 10)], InvalidTypeError, ["options", "mapping"]),
+    # ---- the solver layer: each mistake named, at construction (not at the first solve, not a traceback)
+    (
+        "formulation/list/OneStepQP",
+        as_kwargs(one_step),
+        dict(formulation=["min-norm"]),
+        InvalidTypeError,
+        ["formulation must be a string", "list"],
+    ),
+    ("options/osqp eps_abs text", solver, {"eps_abs": "x"}, InvalidTypeError, ["'eps_abs' must be a number", "str"]),
+    ("options/osqp max_iter float", solver, {"max_iter": 1.5}, InvalidTypeError, ["'max_iter' must be an integer"]),
+    ("options/osqp max_iter -1", solver, {"max_iter": -1}, InvalidParameterError, ["max_iter must be positive"]),
+    ("options/primal_tolerance text", solver, {"primal_tolerance": "abc"}, InvalidParameterError, ["primal_tolerance"]),
+    ("options/primal_tolerance None", solver, {"primal_tolerance": None}, InvalidParameterError, ["primal_tolerance"]),
+    ("options/dual_tolerance -1", solver, {"dual_tolerance": -1}, InvalidParameterError, ["'dual_tolerance'", ">= 0"]),
+    ("options/dual_tolerance NaN", solver, {"dual_tolerance": np.nan}, NonFiniteSettingError, ["'dual_tolerance'"]),
+    *[
+        (f"options/unknown/{name}", named_solver(name), {"bogus": 1}, InvalidParameterError, [name, "bogus"])
+        for name in ("qpsolvers:daqp", "casadi:qpoases")
+        if name in available_solvers()
+    ],
+    # ---- a solver library raising its own exception mid-loop: SolverError with the solver's name and message
+    ("solver raises/osqp", raising_mid_loop, ValueError("boom"), SolverError, ["osqp", "ValueError: boom"]),
+    *[
+        (f"solver raises/{name}", raising_backend(name), KeyError("kaboom"), SolverError, [name, "KeyError", "kaboom"])
+        for name in ("qpsolvers:daqp", "casadi:qpoases")
+        if name in available_solvers()
+    ],
+    # ---- data too large, masked arrays
+    (
+        "plant/1e200 entries/diagnose",
+        lambda big: Plant(big, big, big).diagnose(),
+        np.full((2, 2), 1e200),
+        NonFiniteError,
+        ["CB = C B", "Rescale the plant's units"],
+    ),
+    (
+        "masked/A",
+        lambda A: Plant(A, PLANT.B, PLANT.C),
+        masked(PLANT.A, [[0, 1], [0, 0]]),
+        InvalidTypeError,
+        ["A must be a plain array", "masked", "A.filled"],
+    ),
+    ("masked/B", lambda B: Plant(PLANT.A, B, PLANT.C), masked(PLANT.B, False), InvalidTypeError, ["B", "masked"]),
+    ("masked/C", lambda C: Plant(PLANT.A, PLANT.B, C), masked(PLANT.C, False), InvalidTypeError, ["C", "masked"]),
+    (
+        "masked/x/PerfectControl",
+        lambda x: PerfectControl(PLANT).control(x),
+        masked(X0, [0, 1]),
+        InvalidTypeError,
+        ["x must be a plain array", "x.filled"],
+    ),
+    (
+        "masked/x0/simulate",
+        lambda x: simulate(PLANT, PerfectControl(PLANT), x, 3),
+        masked(X0, False),
+        InvalidTypeError,
+        ["masked"],
+    ),
+    ("masked/x/OneStepQP", lambda x: OneStepQP(PLANT).control(x), masked(X0, [1, 0]), InvalidTypeError, ["masked"]),
     # ---- the plant
     ("plant/PerfectControl", PerfectControl, "paper-c", InvalidTypeError, ["plant must be a perfect_control.Plant"]),
     ("plant/OneStepQP", OneStepQP, "paper-c", InvalidTypeError, ["plant must be a perfect_control.Plant", "str"]),

@@ -4,9 +4,10 @@ Everything public validates through these helpers, so that every bad input
 gets the same kind of message (what was expected, what came, how to fix it)
 and the same mistake raises the same class wherever it is made:
 
-- text, complex numbers, objects, a ``bool`` bound or weight, solver
-  options that are not a mapping with string keys, a plant that is not a
-  ``Plant``: :class:`~perfect_control.errors.InvalidTypeError`;
+- text, complex numbers, objects, masked arrays (``numpy.ma``: fill them
+  first), a ``bool`` bound or weight, solver options that are not a mapping
+  with string keys or an option value of the wrong type, a plant that is not
+  a ``Plant``: :class:`~perfect_control.errors.InvalidTypeError`;
 - a wrong shape or length: :class:`~perfect_control.errors.DimensionError`;
 - NaN or inf in an array of data (states, histories, references):
   :class:`~perfect_control.errors.NonFiniteError`;
@@ -57,6 +58,11 @@ def as_real_array(value: Any, name: str) -> np.ndarray:
     """Convert ``value`` to a float64 array, refusing complex, text and objects."""
     if isinstance(value, (str, bytes)):
         raise InvalidTypeError(f"{name} must be an array of real numbers, got the string {value!r}.")
+    if isinstance(value, np.ma.MaskedArray):  # asarray would silently use the values under the mask
+        raise InvalidTypeError(
+            f"{name} must be a plain array of real numbers, got a numpy masked array: its masked entries have no "
+            f"value here. Fill them first ({name}.filled(value)), or pass {name}.data if none is masked."
+        )
     try:
         arr = np.asarray(value)
     except (ValueError, TypeError) as exc:  # ragged nested lists and the like

@@ -174,24 +174,21 @@ class Diagnosis:
 
 
 def _controllability_matrix(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """``[B, AB, ..., A^{n-1} B]``; if a power overflows, ``[B, (A/a) B, ..., (A/a)^{n-1} B]`` with ``a = ||A||``.
+    """``[B, (A/a) B, ..., (A/a)^{n-1} B]`` with ``a = max |A_ij|``: the rank of ``[B, AB, ..., A^{n-1} B]``.
 
     Scaling ``A`` by a positive number scales each block by a positive
-    number, which leaves the rank unchanged; it keeps a plant with large
-    entries (``1e200``) from overflowing to inf.
+    number, which leaves the rank unchanged, and keeps the blocks of one
+    size: with ``A`` of entries ``1e200`` the powers overflowed (inf), and
+    the relative rank rule compared ``B`` with ``A B`` a ``1e200`` times
+    larger, so that a plant whose ``B`` alone has rank ``n`` was called
+    uncontrollable.
     """
-    with np.errstate(over="ignore", invalid="ignore"):
-        blocks = [B]
-        for _ in range(A.shape[0] - 1):
-            blocks.append(A @ blocks[-1])
-        K = np.hstack(blocks)
-        if np.isfinite(K).all():
-            return K
-        As = A / np.abs(A).max()
-        Bs = B / max(np.abs(B).max(), np.finfo(np.float64).tiny)
-        blocks = [Bs]
-        for _ in range(A.shape[0] - 1):
-            blocks.append(As @ blocks[-1])
+    a = float(np.abs(A).max(initial=0.0))
+    As = A / a if a > 0 else A
+    b = float(np.abs(B).max(initial=0.0))
+    blocks = [B / b if b > 0 else B]
+    for _ in range(A.shape[0] - 1):
+        blocks.append(As @ blocks[-1])
     return np.hstack(blocks)
 
 

@@ -69,7 +69,7 @@ import scipy.sparse as sp
 from .._validation import as_bounds, as_nonnegative_float, read_only
 from ..core.inverses import cb_rank, least_squares_left_inverse, rank_factorization
 from ..core.plant import Plant, as_plant
-from ..errors import InvalidParameterError
+from ..errors import InvalidParameterError, InvalidTypeError
 from ..solvers.contract import QPProblem
 from .parametric import ParametricQP
 from .prediction import PredictionModel
@@ -292,6 +292,11 @@ def build_one_step_qp(
             )
     else:
         model = PredictionModel(as_plant(plant), horizon=1)
+    if not isinstance(formulation, str):
+        raise InvalidTypeError(
+            f"formulation must be a string, one of {', '.join(FORMULATIONS)}; got {formulation!r} of type "
+            f"{type(formulation).__name__}."
+        )
     if formulation not in FORMULATIONS:
         raise InvalidParameterError(f"formulation must be one of {', '.join(FORMULATIONS)}; got {formulation!r}.")
     nu, ny = model.plant.nu, model.plant.ny

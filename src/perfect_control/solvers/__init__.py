@@ -35,7 +35,7 @@ from functools import cache
 
 import qpsolvers
 
-from .._validation import as_solver_options
+from .._validation import as_nonnegative_float, as_solver_options
 from ..errors import InvalidParameterError, InvalidTypeError
 from .casadi_solver import CasadiSolver, casadi_plugins
 from .contract import (
@@ -162,7 +162,14 @@ def make_solver(name: str, problem: QPProblem, options: dict | None = None, verb
     Raises
     ------
     InvalidParameterError
-        Unknown or unavailable solver name, or options the solver refuses.
+        Unknown or unavailable solver name, options the solver refuses (an
+        unknown name or a value out of range, named; refused here, not at the
+        first solve), or a ``primal_tolerance``/``dual_tolerance`` that is not
+        a number >= 0.
+    InvalidTypeError
+        An option value of the wrong type (e.g. OSQP's ``max_iter=1.5``).
+    NonFiniteError
+        NaN or inf in the problem's matrices or ``q``, NaN in its bounds.
     SolverError
         The solver refused the problem at setup (e.g. a non-convex ``P``).
     """
@@ -172,10 +179,10 @@ def make_solver(name: str, problem: QPProblem, options: dict | None = None, verb
         raise InvalidTypeError(f"problem must be a QPProblem, got {type(problem).__name__}.")
     opts = as_solver_options(options, "options")
     tols = {
-        "primal_tolerance": float(opts.pop("primal_tolerance", primal_tolerance(name).value)),
-        "dual_tolerance": float(opts.pop("dual_tolerance", dual_tolerance(name).value)),
-        "verbose": verbose,
+        key: as_nonnegative_float(opts.pop(key, default(name).value), f"the option {key!r}")
+        for key, default in (("primal_tolerance", primal_tolerance), ("dual_tolerance", dual_tolerance))
     }
+    tols["verbose"] = verbose
     family, _, backend = name.partition(":")
     if name == "osqp":
         return OSQPSolver(problem, opts, **tols)

@@ -31,7 +31,7 @@ import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
-from ..errors import SolverError
+from ..errors import InvalidParameterError, SolverError
 from .backend import BackendSolver
 from .contract import QPSolution
 from .exit_codes import DAQP_EXIT_FLAGS, DAQP_INFEASIBLE, HPIPM_INFEASIBLE, HPIPM_STATUS, exit_text
@@ -147,6 +147,13 @@ class CasadiSolver(BackendSolver):
             with silenced(not verbose):
                 self._conic = ca.conic("qp", plugin, {"h": _sparsity(P), "a": _sparsity(A_general)}, opts)
         except RuntimeError as exc:
+            text = str(exc)
+            if "Unknown option" in text or ("option" in text.lower() and "type" in text.lower()):
+                unknown = [ln.split(": ", 1)[-1].strip() for ln in text.splitlines() if "option" in ln.lower()][:1]
+                raise InvalidParameterError(
+                    f"{self.name} refused the options {options!r}: {unknown[0] if unknown else _first_line(exc)}. "
+                    "See the plugin's options (casadi.doc_conic or CasADi's documentation)."
+                ) from None
             raise SolverError(f"{self.name} refused the problem at setup: {_first_line(exc)}") from None
         self._H = _dm(P)
         self._Ag = _dm(A_general)
@@ -178,9 +185,9 @@ class CasadiSolver(BackendSolver):
             with silenced(not self.verbose):
                 res = self._conic(**args)
             stats = self._conic.stats()
-        except RuntimeError as exc:
+        except Exception as exc:  # noqa: BLE001 - CasADi's RuntimeError, or anything a plugin raises: a failed solve
             elapsed = time.perf_counter() - t0
-            status = f"error: {_first_line(exc)}"
+            status = f"error: {type(exc).__name__}: {_first_line(exc)}"
             nan = np.full(n, np.nan)
             return checker.finish(nan, None, status=status, ok=False, iterations=None, solve_time=elapsed)
         elapsed = time.perf_counter() - t0

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import osqp
 
-__all__ = ["SUPPORTED_MAJOR", "VERSION_SUPPORTED", "CompiledCalls", "PublicCalls", "osqp_calls"]
+__all__ = ["SUPPORTED_MAJOR", "VERSION_SUPPORTED", "CompiledCalls", "PublicCalls", "osqp_calls", "setting_kinds"]
 
 #: The major version of osqp whose ``OSQP`` wraps the compiled solver as ``_solver``.
 SUPPORTED_MAJOR = 1
@@ -106,3 +106,23 @@ def osqp_calls(solver: osqp.OSQP) -> CompiledCalls | PublicCalls:
     if compiled is not None and all(hasattr(compiled, name) for name in _COMPILED_API):
         return CompiledCalls(compiled)
     return PublicCalls(solver)
+
+
+def setting_kinds() -> dict[str, str]:
+    """``{setting: "int" | "float"}`` of OSQP's numeric settings, read from its settings object (``{}`` if unreadable).
+
+    OSQP's own check of a setting's type is a pybind error that names no
+    setting; the adapter checks the types first, with these. The settings
+    object (``OSQP().ext.OSQPSettings``) is what ``OSQP.setup`` fills.
+    """
+    try:
+        settings = osqp.OSQP().ext.OSQPSettings()
+    except Exception:  # noqa: BLE001 - another layout: no check of types, OSQP's own error then
+        return {}
+    kinds = {}
+    for name in dir(settings):
+        if not name.startswith("_"):
+            value = getattr(settings, name, None)
+            if isinstance(value, (int, float)) and not isinstance(value, bool):
+                kinds[name] = "float" if isinstance(value, float) else "int"
+    return kinds

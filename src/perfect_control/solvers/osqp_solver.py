@@ -95,7 +95,10 @@ Data OSQP cannot represent
 
 from __future__ import annotations
 
+import contextlib
+import io
 import math
+import numbers
 import time
 from dataclasses import dataclass, replace
 from typing import Any
@@ -104,12 +107,12 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from ..errors import InvalidParameterError, SolverError
+from ..errors import InvalidParameterError, InvalidTypeError, SolverError
 from .checker import AnswerChecker, Assessment
 from .checks import primal_violation
 from .contract import BOUND_CLIP, QPProblem, QPSolution, QPSolver, SolveRecord
 from .kkt import KKTPoint
-from .osqp_shim import osqp_calls
+from .osqp_shim import osqp_calls, setting_kinds
 from .silence import silenced
 
 __all__ = ["OSQP_DEFAULTS", "OSQP_FIRST_PASS", "OSQPSolver"]
@@ -149,6 +152,25 @@ _NO_ACTIVE_SET = 2
 _POLISHED = 1
 #: Largest problem for which the dense ``P^+`` of the empty-active-set refinement is formed at setup.
 _REFINE_MAX_VARIABLES = 2000
+
+
+#: OSQP's numeric settings and their kinds, for the check of option types.
+_SETTING_KINDS = setting_kinds()
+
+
+def _check_option_types(options: dict, name: str) -> None:
+    """Refuse an OSQP option of the wrong type, naming it (OSQP's own error names none)."""
+    for key, value in options.items():
+        kind = _SETTING_KINDS.get(key)
+        if kind == "float" and (isinstance(value, bool) or not isinstance(value, numbers.Real)):
+            raise InvalidTypeError(
+                f"{name}: the option {key!r} must be a number, got {value!r} of type {type(value).__name__}."
+            )
+        if kind == "int" and not isinstance(value, numbers.Integral):  # bool is one: OSQP's flags are ints
+            raise InvalidTypeError(
+                f"{name}: the option {key!r} must be an integer (True/False for a flag), got {value!r} of type "
+                f"{type(value).__name__}."
+            )
 
 
 @dataclass(frozen=True)
@@ -216,6 +238,7 @@ class OSQPSolver(QPSolver):
                 f"the option 'first_pass' must be True or False, got {first_pass!r}. False runs one pass "
                 "at the accurate settings."
             )
+        _check_option_types(options, name)
         settings = {**OSQP_DEFAULTS, **options, "verbose": bool(verbose)}
         self.settings = settings
         chose_accuracy = "eps_abs" in options or "eps_rel" in options
@@ -228,8 +251,9 @@ class OSQPSolver(QPSolver):
         self._resend = False  # after a refused update: send every vector again, so that OSQP holds the checker's
         self._osqp = osqp.OSQP()
         self._quiet = silenced(not verbose, fds=())  # OSQP's Python build prints through sys.stdout
+        said = io.StringIO()  # what OSQP prints about a refused setup: the reason, which its exception lacks
         try:
-            with silenced(not verbose):
+            with silenced(not verbose), contextlib.redirect_stdout(said) if not verbose else contextlib.nullcontext():
                 self._osqp.setup(
                     sp.triu(problem.P, format="csc"),
                     checker.q,
@@ -240,8 +264,14 @@ class OSQPSolver(QPSolver):
                 )
         except ValueError as exc:  # unknown setting names
             raise InvalidParameterError(f"OSQP refused the options {options!r}: {exc}") from None
-        except osqp.OSQPException as exc:  # e.g. a non-convex P
-            raise SolverError(f"{name} refused the problem at setup (OSQP error {exc.args}).") from None
+        except osqp.OSQPException as exc:  # a setting out of range, or e.g. a non-convex P
+            reason = "; ".join(line.strip().rstrip(".") for line in said.getvalue().splitlines() if "ERROR" in line)
+            if "settings validation" in reason.lower() or "validate_settings" in reason:
+                raise InvalidParameterError(
+                    f"OSQP refused the options {options!r}: {reason or exc.args}. See OSQP's documentation of "
+                    "its settings for the allowed ranges."
+                ) from None
+            raise SolverError(f"{name} refused the problem at setup (OSQP error {exc.args}: {reason}).") from None
         self._calls = osqp_calls(self._osqp)  # the per-step calls (compiled object or public API)
         n = problem.n_variables
         self._P_pinv = None
@@ -358,7 +388,12 @@ class OSQPSolver(QPSolver):
             if vectors is not None or self._resend:
                 self._update(*(vectors or (None, None, None)))
             t0 = time.perf_counter()
-            calls.solve()
+            try:
+                calls.solve()
+            except Exception as exc:  # noqa: BLE001 - OSQP's own exception, or a library's below it: a failed solve
+                nan = np.full(self.checker.q.size, np.nan)
+                status = f"error: {type(exc).__name__}: {exc}"
+                self.checker.finish(nan, None, status=status, ok=False, iterations=None, solve_time=0.0, raw=exc)
             elapsed = time.perf_counter() - t0
         x, y, info = calls.result()
         return x, y, info, elapsed

@@ -46,6 +46,7 @@ import numpy as np
 import qpsolvers
 import scipy.sparse as sp
 
+from ..errors import InvalidParameterError
 from .backend import BackendSolver
 from .contract import QPSolution
 from .exit_codes import DAQP_EXIT_FLAGS, DAQP_INFEASIBLE, exit_text
@@ -122,6 +123,8 @@ class QpsolversSolver(BackendSolver):
     def _setup(self, options: dict) -> None:
         self.options = {**QPSOLVERS_DEFAULTS.get(self.backend, {}), **options}
         self._dense = self.backend not in qpsolvers.sparse_solvers
+        if options:
+            self._check_options(options)
         P = self.checker.P
         self._Pm = P if self._dense else sp.csc_matrix(P)
         self._Ag = self._A_general.toarray() if self._dense else sp.csc_matrix(self._A_general)
@@ -129,6 +132,29 @@ class QpsolversSolver(BackendSolver):
         self._vacuous = (np.zeros((1, n)) if self._dense else sp.csc_matrix((1, n))), np.ones(1)
         self._last_split: tuple | None = None
         self._matrices: tuple = ()
+
+    def _check_options(self, options: dict) -> None:
+        """Refuse options the backend does not take now, not at the first solve: one solve of a 1-variable QP.
+
+        qpsolvers hands options to the backend as keywords at every solve, so
+        an unknown name or a value of the wrong kind surfaced only then, as a
+        failed solve. The backend's complaint (a ``TypeError`` or
+        ``ValueError``, e.g. DAQP's ``unexpected keyword argument``) is named here.
+        """
+        P, q, G, h = np.eye(1), np.zeros(1), np.ones((1, 1)), np.ones(1)
+        if not self._dense:
+            P, G = sp.csc_matrix(P), sp.csc_matrix(G)
+        with warnings.catch_warnings(), silenced(not self.verbose):
+            warnings.simplefilter("ignore")
+            try:
+                qpsolvers.solve_problem(qpsolvers.Problem(P, q, G, h), solver=self.backend, **self.options)
+            except (TypeError, ValueError, KeyError) as exc:
+                raise InvalidParameterError(
+                    f"{self.name} refused the options {options!r}: {type(exc).__name__}: {exc}. See the backend's "
+                    "documentation for its option names and values."
+                ) from None
+            except Exception:  # noqa: BLE001 - anything else is not about the options: the real solves judge it
+                pass
 
     def _split(self, l: np.ndarray, u: np.ndarray) -> tuple:
         """Row masks of the general rows: equalities, finite upper sides, finite lower sides."""
