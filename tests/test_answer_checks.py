@@ -1,7 +1,7 @@
 """An answer is judged from the point returned, and anything not finite refuses it.
 
 - OSQP refuses an update it cannot represent and keeps the previous vectors: the adapter raises
-  (it used to return the previous step's answer, status "solved", error estimate 7e-18).
+  (it used to return the previous step's answer, status "solved", error estimate 6.5e-18).
 - The per-step acceptance computes its residuals from the returned point: a point moved by 1e-3
   with OSQP's own report of the unmoved one is not accepted.
 - NaN in any input of the checks refuses; an accepted answer always carries a finite error

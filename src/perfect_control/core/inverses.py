@@ -29,12 +29,13 @@ with ``s`` the size of the data ``M`` is computed from (:func:`rank_rule`):
   *computed*, and the rounding of the product is of the order of
   ``n eps ||C|| ||B||``, whatever ``sigma_max(C B)`` is. A threshold relative
   to ``sigma_max(C B)`` alone has no absolute scale: when ``C B`` is zero to
-  rounding (a realisation in which ``C B = 0`` structurally, seen with a
-  Wood-Berry column realised by python-control/slycot, computed
-  ``sigma = 2.2e-16``) it is ``1e-31``, the rounding counts as rank 1, and
-  the law divides by it (a gain of ``4.5e15``, inputs of ``2e186`` after 12
-  steps). With the data's scale such a ``C B`` has rank 0, and the law
-  gives ``u = 0`` (its diagnosis says so).
+  rounding (a realisation in which ``C B = 0`` structurally, as a
+  Wood-Berry column realised by python-control/slycot, or ``C B = 0`` in
+  rotated coordinates: ``n = 4``, ``nu = ny = 2``, computed singular values
+  ``4.7e-16`` and ``1.5e-17``) that threshold is ``2e-31``, the rounding
+  counts as rank 2, and the law divides by it (a gain of ``5.7e16``, inputs
+  of ``2.5e193`` after 12 steps). With the data's scale such a ``C B`` has
+  rank 0, and the law gives ``u = 0`` (its diagnosis says so).
 
 Since ``sigma_max(C B) <= ||C|| ||B||`` the rule for ``C B`` is never more
 permissive than the relative one. :class:`RankDecision` keeps the singular

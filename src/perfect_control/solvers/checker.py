@@ -95,8 +95,8 @@ class AnswerChecker:
       when no inequality row exists, and otherwise measured as the distance
       of that component to the verified KKT point of the answer's active set
       plus that point's own bound. Residuals small relative to the terms do
-      not bound that error: a bounded least-squares stage was accepted by
-      them 6e-5 off (tolerance 3.6e-6);
+      not bound that error: the bounded least-squares stage of a one-step QP
+      (rank CB = 1) was accepted by them alone, with an error estimate of NaN;
     - with the curvature not computed (problems beyond
       :data:`~perfect_control.solvers.checks.CURVATURE_MAX_VARIABLES`), the
       relative residual tests and the distance to the verified KKT point.
