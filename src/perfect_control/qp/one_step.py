@@ -248,6 +248,7 @@ class OneStepQP:
     def _failed(self, exc: SolverError, stage: int, *done: SolveRecord) -> SolverError:
         records = (*done, exc.record) if exc.record is not None else done
         self.last_records = records
+        self._last_u = None  # no answer: last_step is None
         if self.keep_history:
             self.history.append(records)
         where = ""
@@ -263,7 +264,8 @@ class OneStepQP:
 
     @property
     def last_step(self) -> OneStepAnswer | None:
-        """The last answer, its solver error and its formulation error, apart (``None`` before the first).
+        """The last answer, its solver error and its formulation error, apart (``None`` before the first,
+        and after a step that raised).
 
         Computed when asked for, so a step costs nothing for it.
         """
