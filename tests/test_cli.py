@@ -396,11 +396,11 @@ def test_a_solver_library_raising_mid_run_is_one_line_and_exit_code_1(monkeypatc
 
     real, calls = OSQPSolver._run, []
 
-    def broken(self):
+    def broken(self, *args, **kwargs):
         calls.append(1)
         if len(calls) > 3:
             raise ValueError("osqp: workspace not initialised")  # as a library's own exception
-        return real(self)
+        return real(self, *args, **kwargs)
 
     monkeypatch.setattr(OSQPSolver, "_run", broken)
     out = tmp_path / "run.csv"

@@ -79,8 +79,9 @@ def _bad_bounds(size: int) -> list:
     return [np.nan, [np.nan] * size, True, "0.1", np.ones(size + 1), np.ones((2, size)), 1j]
 
 
-def _bad_sizes() -> list:
-    return [0, -1, 1.5, "3", True, None, np.nan, 10**12]
+def _bad_sizes(none_too: bool = True) -> list:
+    """Sizes that are not a positive integer (``None`` is a documented default for a plant's delay)."""
+    return [0, -1, 1.5, "3", True, np.nan, 10**12] + ([None] if none_too else [])
 
 
 def _make_plant(A=None, B=None, C=None, delay=3):
@@ -93,7 +94,7 @@ CASES = {
     "Plant A": (lambda v: _make_plant(A=v), "A", _bad_matrices((2, 2), (2, 3))),
     "Plant B": (lambda v: _make_plant(B=v), "B", _bad_matrices((2, 4), (3, 4))),
     "Plant C": (lambda v: _make_plant(C=v), "C", _bad_matrices((3, 2), (3, 3))),
-    "Plant delay": (lambda v: _make_plant(delay=v), "delay", _bad_sizes()),
+    "Plant delay": (lambda v: _make_plant(delay=v), "delay", _bad_sizes(none_too=False)),
     "law inverse": (lambda v: PerfectControl(PLANT_C, inverse=v), "inverse", ["x", np.ones((3, 4)), True] + NOT_FINITE),
     "law x": (lambda v: PerfectControl(PLANT_C).control(v), "x", _bad_vectors(2)),
     "law u_past": (lambda v: PerfectControl(PLANT_C).control(X0_C, v), "u_past", _bad_matrices((2, 4), (2, 3))[:6]),

@@ -31,6 +31,13 @@ Verdicts, decided per controller from an :class:`AgreementTolerance` (data):
     not the above, but the part of ``du`` in ``range(M^T)`` is within
     ``range_tol`` and the cost equals the law's within ``cost_tol``: ``du``
     lies in ``ker(CB)``.
+``"formulation loses accuracy"``
+    the controller reports an own error bound of its formulation
+    (``last_step.formulation_error_bound``, as
+    :class:`~perfect_control.qp.one_step.OneStepQP` does) above the ``du``
+    tolerance: then its answers are not called the law's even when they
+    measured within the tolerance (``"agrees"`` or ``"not minimum-norm"``
+    otherwise). The row's ``formulation_error_bound`` and ``note`` say by how much.
 ``"disagrees"``
     anything else that the controller returned.
 ``"rejected"``
@@ -70,27 +77,33 @@ Every public name of the three is importable from here.
 
 from __future__ import annotations
 
-import time
-from collections import Counter
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from .._validation import as_positive_int
-from ..core._step_inputs import is_exact_finite
-from ..core.inverses import numerical_rank, pinv, singular_values
+from ..core.inverses import cb_rank, pinv
 from ..core.law import PerfectControl
 from ..core.plant import Plant, as_plant
-from ..core.simulate import _closed_loop, preview_length
-from ..errors import InvalidParameterError, InvalidTypeError, PerfectControlError, SolverError
+from ..core.simulate import _closed_loop
+from ..errors import InvalidParameterError, InvalidTypeError, SolverError
 from .closed_loop import closed_loop_metrics, controller_settings, given_bounds, honoured_bounds, settling_band
+from .probe import (
+    Probe,
+    Question,
+    Refused,
+    Stopped,
+    max_iterations,
+    solver_name,
+    status_summary,
+)
 from .report import AgreementReport, AgreementRow
 from .verdicts import (
     AGREES,
     DISAGREES,
     FAILED,
+    FORMULATION_LOSES_ACCURACY,
     NOT_MINIMUM_NORM,
     REJECTED,
     VERDICTS,
@@ -101,6 +114,7 @@ from .verdicts import (
 __all__ = [
     "AGREES",
     "NOT_MINIMUM_NORM",
+    "FORMULATION_LOSES_ACCURACY",
     "DISAGREES",
     "REJECTED",
     "FAILED",
@@ -115,132 +129,6 @@ __all__ = [
 ]
 
 
-# --------------------------------------------------------------------------- probing controllers
-@dataclass(frozen=True)
-class _Question:
-    x: np.ndarray
-    u_past: np.ndarray
-    y_ref: np.ndarray
-
-
-class _Stopped(Exception):
-    """Raised by a probe to end a closed-loop run after the controller raised."""
-
-
-def _record_of(controller: Any) -> Any:
-    """The controller's ``last_record``: the record of its latest solve (OneStepQP, MPC), or ``None``."""
-    rec = getattr(controller, "last_record", None)
-    return rec if hasattr(rec, "status") else None
-
-
-class Refused:
-    """Stands in for a controller that could not be built: every ``control`` call raises that error.
-
-    A comparison then files a solver that refused the problem at set-up
-    (a :class:`~perfect_control.errors.SolverError`: ``"rejected"``) the same
-    way as one that refuses it at the first solve, and any other error as
-    ``"failed"``, instead of ending the whole comparison.
-
-    Parameters
-    ----------
-    error:
-        The exception the construction raised.
-    """
-
-    def __init__(self, error: BaseException) -> None:
-        self.error = error
-
-    def control(self, x, u_past, y_ref):
-        """Raise the stored error."""
-        raise self.error
-
-
-class _Probe:
-    """Wraps a controller: times each call, keeps the questions, answers and solve records.
-
-    The probe is asked only with data checked where it entered: by the
-    closed loop (rows of its checked arrays) or from questions checked on
-    entry, so it copies them without checking them again. The controller's
-    answer is the data that enters here: the probe checks it, and after the
-    wrapped controller raises or answers with something that is not an input
-    vector, it remembers the error and raises :class:`_Stopped`.
-    """
-
-    def __init__(self, plant: Plant, controller: Any, preview: bool = False) -> None:
-        self.plant = plant
-        self.controller = controller
-        #: The reference preview the closed loop hands on (0: y_ref(k+d) only); questions keep its first row.
-        self.preview = preview_length(controller) if preview else 0
-        self.questions: list[_Question] = []
-        self.answers: list[np.ndarray] = []
-        self.times: list[float] = []
-        self.records: list[Any] = []
-        self.error: BaseException | None = None
-        self.error_verdict = ""
-        self._u_shape = (plant.nu,)
-
-    def control(self, x, u_past, y_ref) -> np.ndarray:
-        plant = self.plant
-        ahead = None if y_ref is None else np.array(y_ref)
-        if ahead is not None and ahead.ndim == 2:  # a preview (P, ny): the question is its first row
-            q = _Question(np.array(x), np.array(u_past), ahead[0].copy())
-        else:
-            q = _Question(np.array(x), np.array(u_past), np.zeros(plant.ny) if ahead is None else ahead)
-            ahead = q.y_ref
-        t0 = time.perf_counter()
-        try:
-            u = self.controller.control(q.x.copy(), q.u_past.copy(), ahead.copy())
-            elapsed = time.perf_counter() - t0
-        except SolverError as exc:
-            self._stop(exc, REJECTED)
-        except Exception as exc:  # noqa: BLE001 - a comparison must survive any controller
-            self._stop(exc, FAILED)
-        if is_exact_finite(u, self._u_shape):  # the cheap check, else the full one
-            u = np.array(u, dtype=float)
-        else:
-            try:
-                u = np.array(plant.check_input(u, "u"), dtype=float)
-            except PerfectControlError as exc:
-                self._stop(exc, FAILED)
-        self.questions.append(q)
-        self.answers.append(u)
-        self.times.append(elapsed)
-        self.records.append(_record_of(self.controller))
-        return u
-
-    def _stop(self, exc: BaseException, verdict: str):
-        self.error = exc
-        self.error_verdict = verdict
-        raise _Stopped from exc
-
-
-def _solver_name(controller: Any, records: list[Any], error: BaseException | None) -> str:
-    for rec in [getattr(error, "record", None), *reversed(records)]:
-        name = getattr(rec, "solver", None)
-        if name:
-            return str(name)
-    name = getattr(controller, "solver_name", None) or getattr(controller, "solver", None)
-    return name if isinstance(name, str) else ""
-
-
-def _status_summary(records: list[Any], error: BaseException | None) -> str:
-    statuses = [str(r.status) for r in records if r is not None and getattr(r, "status", None) is not None]
-    err_status = getattr(error, "status", None) if error is not None else None
-    if err_status is not None:
-        statuses.append(str(err_status))
-    if not statuses:
-        return ""
-    counts = Counter(statuses)
-    if len(counts) == 1:
-        return statuses[0]
-    return ", ".join(f"{s} x{c}" for s, c in counts.most_common())
-
-
-def _max_iterations(records: list[Any]) -> int | None:
-    its = [r.iterations for r in records if r is not None and isinstance(getattr(r, "iterations", None), int)]
-    return max(its) if its else None
-
-
 # --------------------------------------------------------------------------- the comparison core
 class _Geometry:
     """``M = CB``, the projector ``M^+ M`` onto ``range(M^T)``, the rank and ``sigma_r``."""
@@ -248,10 +136,10 @@ class _Geometry:
     def __init__(self, plant: Plant, tol: float | None) -> None:
         M = plant.CB
         self.M = M
-        self.range_projector = pinv(M, tol) @ M
-        s = singular_values(M)
-        self.rank = numerical_rank(M, tol)
-        self.sigma_r = float(s[self.rank - 1]) if self.rank > 0 else float("nan")
+        decision = cb_rank(plant.C, plant.B, tol)  # the package's one decision of rank CB
+        self.range_projector = pinv(M, decision.tolerance) @ M
+        self.rank = decision.rank
+        self.sigma_r = decision.sigma_above
 
 
 def _nanmax(values: np.ndarray) -> float:
@@ -262,7 +150,7 @@ def _row(
     name: str,
     plant: Plant,
     geo: _Geometry,
-    probe: _Probe,
+    probe: Probe,
     u_ref: np.ndarray,
     tolerance: AgreementTolerance,
     run: tuple[float, float] | None,
@@ -290,11 +178,15 @@ def _row(
     cost_difference = float(dcost[np.argmax(np.abs(dcost))]) if k else float("nan")
     u_scale = _nanmax(np.linalg.norm(u_ref, axis=1))
     max_r = _nanmax(np.linalg.norm(y_ref - f, axis=1))
+    bounds = [b for b in probe.bounds if b is not None]
+    bound = (float("nan") if any(b != b for b in bounds) else max(bounds)) if bounds else None
+    note = ""
     if probe.error is not None:
         verdict = probe.error_verdict
         message = f"{type(probe.error).__name__}: {probe.error}"
     else:
         verdict = tolerance.verdict(max_du, max_du_range, cost_difference, u_scale, max_r**2)
+        verdict, note = tolerance.formulation_verdict(verdict, bound, u_scale)
         message = ""
     times = np.array(probe.times)
     return AgreementRow(
@@ -313,11 +205,13 @@ def _row(
         run_max_dy=None if run is None else run[1],
         time_per_step=float(times.mean()) if k else float("nan"),
         time_max=float(times.max()) if k else float("nan"),
-        solver=_solver_name(probe.controller, probe.records, probe.error),
-        status=_status_summary(probe.records, probe.error),
-        iterations=_max_iterations(probe.records),
+        solver=solver_name(probe.controller, probe.records, probe.error),
+        status=status_summary(probe.records, probe.error),
+        iterations=max_iterations(probe.records),
         message=message,
         failed_step=k if probe.error is not None else None,
+        formulation_error_bound=bound,
+        note=note,
     )
 
 
@@ -358,9 +252,9 @@ def _check_inputs(plant, controllers, reference, tolerance):
     return ref_name, ref, others, tolerance
 
 
-def _ask_reference(plant: Plant, ref_name: str, reference: Any, questions: list[_Question]):
+def _ask_reference(plant: Plant, ref_name: str, reference: Any, questions: list[Question]):
     """The reference's answers and mean time per call; the reference must not fail."""
-    probe = _Probe(plant, reference)
+    probe = Probe(plant, reference)
     _answer_all(probe, questions)
     if probe.error is not None:
         raise _reference_failed(ref_name, probe, f"at question {len(probe.answers)}") from probe.error
@@ -368,7 +262,7 @@ def _ask_reference(plant: Plant, ref_name: str, reference: Any, questions: list[
     return u, float(np.mean(probe.times)) if probe.times else float("nan")
 
 
-def _reference_failed(ref_name: str, probe: _Probe, where: str) -> SolverError:
+def _reference_failed(ref_name: str, probe: Probe, where: str) -> SolverError:
     """The error of a comparison whose reference raised (it needs a reference that always answers)."""
     return SolverError(
         f"the reference {ref_name!r} failed {where}: {type(probe.error).__name__}: {probe.error}. "
@@ -392,11 +286,11 @@ def _report(plant, ref_name, mode, steps, geo, tolerance, ref_time, rows, **clos
     )
 
 
-def _answer_all(probe: _Probe, questions: list[_Question]) -> None:
+def _answer_all(probe: Probe, questions: list[Question]) -> None:
     try:
         for q in questions:
             probe.control(q.x, q.u_past, q.y_ref)
-    except _Stopped:
+    except Stopped:
         pass
 
 
@@ -445,7 +339,7 @@ def compare_at_states(
             )
         x, u_past, y_ref = (*s, None, None)[:3]
         questions.append(
-            _Question(
+            Question(
                 np.array(plant.check_state(x)),
                 np.array(plant.check_history(u_past)),
                 np.zeros(plant.ny) if y_ref is None else np.array(plant.check_output(y_ref)),
@@ -457,7 +351,7 @@ def compare_at_states(
     u_ref, ref_time = _ask_reference(plant, ref_name, ref, questions)
     rows = []
     for name, c in others.items():
-        probe = _Probe(plant, c)
+        probe = Probe(plant, c)
         _answer_all(probe, questions)
         rows.append(_row(name, plant, geo, probe, u_ref[: len(probe.answers)], tolerance, None))
     return _report(plant, ref_name, "states", len(questions), geo, tolerance, ref_time, rows)
@@ -527,12 +421,12 @@ def compare_runs(
     ref_name, ref, others, tolerance = _check_inputs(plant, controllers, reference, tolerance)
     steps = as_positive_int(steps, "steps")
     geo = _Geometry(plant, rank_tol)
-    ref_probe = _Probe(plant, ref, preview)
+    ref_probe = Probe(plant, ref, preview)
     try:
         ref_run = _closed_loop(
             plant, ref_probe, x0, steps, y_ref, u_history, None, check_u=False, preview=ref_probe.preview
         )
-    except _Stopped:
+    except Stopped:
         raise _reference_failed(
             ref_name, ref_probe, f"at step {len(ref_probe.answers)} of its own run"
         ) from ref_probe.error
@@ -562,7 +456,7 @@ def compare_runs(
     metrics = [measure(ref_name, ref, ref_run, ref_probe.times)] if mode == "closed-loop" else []
     rows = []
     for name, c in others.items():
-        probe = _Probe(plant, c, preview and mode == "closed-loop")
+        probe = Probe(plant, c, preview and mode == "closed-loop")
         if mode == "along":
             _answer_all(probe, ref_probe.questions)
             u_ref = np.array(ref_probe.answers[: len(probe.answers)])
@@ -571,7 +465,7 @@ def compare_runs(
         run = None
         try:
             run = _closed_loop(plant, probe, x0, steps, y_ref, u_history, None, check_u=False, preview=probe.preview)
-        except _Stopped:
+        except Stopped:
             pass
         k = len(probe.answers)
         if k:

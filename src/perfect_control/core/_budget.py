@@ -56,10 +56,10 @@ MIN_MEMORY_LIMIT = 64 * 2**20
 #: The environment variable that sets the limit explicitly (bytes, or a number with K, M, G or T).
 MEMORY_LIMIT_VARIABLE = "PERFECT_CONTROL_MEMORY_LIMIT"
 #: MPC's peak working memory per QP over the dense data it keeps: the QP's matrices are assembled from blocks
-#: (stacked, converted to sparse, copied by the solver). Measured on example C, N = 30 ... 600, as peak / dense
-#: data: numpy's peak (tracemalloc) 3.0 per QP, the process's peak RSS 5.9 with one QP, 13.3 with two (soft
-#: output bounds: least violation, then the cost). 7 per QP covers both.
-MPC_WORKING_COPIES = 7
+#: (stacked, converted to sparse, copied by the solver and by its answer checks). On example C, N = 30, numpy's
+#: peak (tracemalloc) is up to 9.5 times the dense data per QP with output and rate bounds (two QPs: least
+#: violation, then the cost) and 3.6 without; 10 covers both (``tests/test_budget.py`` checks it).
+MPC_WORKING_COPIES = 10
 
 _FLOAT = 8  # bytes of a float64
 _UNITS = {"": 1, "K": 2**10, "M": 2**20, "G": 2**30, "T": 2**40}

@@ -320,8 +320,10 @@ class Plant:
     # --------------------------------------------------------- the predictor
     @cached_property
     def CB(self) -> np.ndarray:
-        """The matrix ``M = C B`` (ny x nu) that the perfect control law inverts."""
-        return read_only(self.C @ self.B)
+        """The matrix ``M = C B`` (ny x nu) that the perfect control law inverts (inf where it overflows:
+        the law and the diagnosis refuse it by name, so no numpy warning is printed)."""
+        with np.errstate(over="ignore", invalid="ignore"):
+            return read_only(self.C @ self.B)
 
     @cached_property
     def free_response_matrices(self) -> tuple[np.ndarray, np.ndarray]:

@@ -21,7 +21,6 @@ own check of its arguments takes its cheap path
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
@@ -31,6 +30,7 @@ from ..errors import DimensionError, InvalidTypeError, NonFiniteError, PerfectCo
 from ._budget import require_memory, trajectory_bytes
 from ._step_inputs import is_exact_finite
 from .plant import Plant, as_plant
+from .trajectory import BatchTrajectory, Trajectory, trajectory_columns, trajectory_table
 
 __all__ = [
     "Controller",
@@ -48,107 +48,6 @@ class Controller(Protocol):
     """Anything with ``control(x, u_past, y_ref) -> u``: the law, a QP, an MPC."""
 
     def control(self, x: np.ndarray, u_past: np.ndarray, y_ref: np.ndarray | None) -> np.ndarray: ...
-
-
-@dataclass(frozen=True)
-class Trajectory:
-    """A closed-loop run, time-major.
-
-    Attributes
-    ----------
-    x: (steps+1, n)
-        States ``x(0) ... x(steps)``.
-    u: (steps, nu)
-        Inputs ``u(0) ... u(steps-1)`` as the controller issued them (each
-        reaches the plant ``d-1`` steps later).
-    y: (steps+1, ny)
-        Outputs ``y(k) = C x(k)``.
-    y_ref: (steps+1, ny)
-        The reference at each time ``k``, aligned with ``y``; at step k the
-        controller was given ``y_ref(k+d)``.
-    u_history: (d-1, nu)
-        Inputs before the start, newest first (``u(-1)`` first).
-    delay:
-        The plant's delay d.
-    dt:
-        The plant's sample time, or ``None`` (time in steps).
-    y_measured: (steps+1, ny) or None
-        With measurement noise: what an output-feedback controller measured,
-        ``y + v``; ``None`` otherwise.
-    """
-
-    x: np.ndarray
-    u: np.ndarray
-    y: np.ndarray
-    y_ref: np.ndarray
-    u_history: np.ndarray
-    delay: int
-    dt: float | None = None
-    y_measured: np.ndarray | None = None
-
-    @property
-    def t(self) -> np.ndarray:
-        """The times of ``x`` and ``y``: ``k * dt``, or ``k`` when ``dt`` is ``None``."""
-        k = np.arange(self.steps + 1)
-        return k * self.dt if self.dt is not None else k
-
-    @property
-    def steps(self) -> int:
-        """Number of control steps."""
-        return self.u.shape[0]
-
-    @property
-    def time(self) -> np.ndarray:
-        """The time indices ``k = 0, 1, ..., steps`` of ``x`` and ``y``."""
-        return np.arange(self.steps + 1)
-
-    @property
-    def output_error(self) -> np.ndarray:
-        """``y(k) - y_ref(k)``, shape (steps+1, ny)."""
-        return self.y - self.y_ref
-
-    def to_pandas(self):
-        """The run as a ``pandas.DataFrame`` indexed by ``k``, columns ``x1.., u1.., y1.., y_ref1..``.
-
-        ``u`` is NaN in the last row (``u(steps)`` is never computed). Needs
-        pandas (``pip install pandas``); the columns are those of
-        :func:`trajectory_table`, as in the CSV files of :mod:`perfect_control.io.results`.
-        """
-        try:
-            import pandas as pd
-        except ImportError:
-            raise ImportError(
-                "Trajectory.to_pandas() needs pandas, which is not installed; install it with `pip install pandas`."
-            ) from None
-        columns, table = trajectory_table(self)
-        frame = pd.DataFrame(table[:, 1:], columns=columns[1:], index=pd.RangeIndex(self.steps + 1, name="k"))
-        return frame
-
-
-def trajectory_columns(n: int, nu: int, ny: int, *, time: bool = False) -> list[str]:
-    """The column names ``k, x1.., u1.., y1.., y_ref1..`` for the given sizes (``k, t, x1..`` with ``time``)."""
-    return (
-        ["k"]
-        + (["t"] if time else [])
-        + [f"x{i + 1}" for i in range(n)]
-        + [f"u{i + 1}" for i in range(nu)]
-        + [f"y{i + 1}" for i in range(ny)]
-        + [f"y_ref{i + 1}" for i in range(ny)]
-    )
-
-
-def trajectory_table(traj: Trajectory) -> tuple[list[str], np.ndarray]:
-    """``(columns, table)``: the trajectory as one float table of shape (steps+1, columns).
-
-    One row per time ``k = 0 ... steps``, columns :func:`trajectory_columns`,
-    with a ``t = k dt`` column after ``k`` when the trajectory has a sample time.
-    The ``u`` cells of the last row (``u(steps)`` is never computed) are NaN.
-    """
-    u = np.vstack([traj.u, np.full((1, traj.u.shape[1]), np.nan)])
-    timed = getattr(traj, "dt", None) is not None
-    times = [traj.time[:, None].astype(float)] + ([traj.t[:, None]] if timed else [])
-    table = np.hstack([*times, traj.x, u, traj.y, traj.y_ref])
-    return trajectory_columns(traj.x.shape[1], traj.u.shape[1], traj.y.shape[1], time=timed), table
 
 
 def _reference_function(y_ref, plant: Plant, steps: int) -> Callable[[int], np.ndarray]:
@@ -277,6 +176,12 @@ def simulate(
     Returns
     -------
     Trajectory
+
+    Raises
+    ------
+    NonFiniteError
+        The closed loop overflowed: a controller's input or a state is not
+        finite; the message names the step (a trajectory never holds NaN or inf).
     """
     as_plant(plant)
     if not callable(getattr(controller, "control", None)):
@@ -360,6 +265,8 @@ def _closed_loop(
         except PerfectControlError as exc:  # refused x(k): say that the loop diverged, and where
             if not np.isfinite(xs[k]).all():
                 raise _diverged(xs, k, controller) from exc
+            if isinstance(exc, NonFiniteError):  # the loop's own data overflowed (its inputs were checked)
+                raise _at_step(exc, k, xs[k]) from None
             raise
         if check_u and not is_exact_finite(u, u_shape):  # the cheap check, else the full one
             u = _checked_input(u, k, controller, nu)
@@ -476,6 +383,15 @@ def _label(controller: Any) -> str:
     return type(controller if inner is None else inner).__name__
 
 
+def _at_step(exc: NonFiniteError, k: int, x: np.ndarray) -> NonFiniteError:
+    """The controller's ``NonFiniteError`` at step k, saying where the loop overflowed."""
+    cause = ""
+    if not np.isfinite(x).all():
+        cause = f" The state x({k}) itself is not finite: the closed loop overflowed at step {k - 1}."
+    advice = " Rescale the plant's units, or check that the loop is stable."
+    return type(exc)(f"at step {k} of the closed loop: {exc}{cause}{advice}")
+
+
 def _checked_input(u, k: int, controller: Any, nu: int) -> np.ndarray:
     """A controller's answer at step k as a finite input vector of length nu, or the package's error naming both."""
     try:
@@ -495,32 +411,6 @@ def _diverged(xs: np.ndarray, k: int, controller: Any) -> NonFiniteError:
     )
 
 
-@dataclass(frozen=True)
-class BatchTrajectory:
-    """Closed-loop runs from many initial states at once, batch-major then time-major.
-
-    ``x`` (batch, steps+1, n), ``u`` (batch, steps, nu), ``y`` (batch, steps+1, ny),
-    ``y_ref`` (steps+1, ny) shared by the batch. ``run(i)`` is run i as a
-    :class:`Trajectory`.
-    """
-
-    x: np.ndarray
-    u: np.ndarray
-    y: np.ndarray
-    y_ref: np.ndarray
-    u_history: np.ndarray
-    delay: int
-    dt: float | None = None
-
-    @property
-    def batch_size(self) -> int:
-        return self.x.shape[0]
-
-    def run(self, i: int) -> Trajectory:
-        """Run ``i`` of the batch as an ordinary :class:`Trajectory`."""
-        return Trajectory(self.x[i], self.u[i], self.y[i], self.y_ref, self.u_history[i], self.delay, self.dt)
-
-
 def simulate_batch(plant: Plant, law: Any, x0s, steps: int, y_ref=None, u_history=None) -> BatchTrajectory:
     """Closed loop of a *linear* law from many initial states at once, vectorised over the batch.
 
@@ -534,6 +424,13 @@ def simulate_batch(plant: Plant, law: Any, x0s, steps: int, y_ref=None, u_histor
     x0s: (batch, n) initial states.
     y_ref: as in :func:`simulate`, shared by all runs (callables are evaluated once per step).
     u_history: ``None``, one history (d-1, nu) for all runs, or (batch, d-1, nu).
+
+    Raises
+    ------
+    NonFiniteError
+        A run overflowed: the message names the first step at which an input
+        or a state of a run is not finite, and that run (its row of ``x0s``),
+        where :func:`simulate` of that run raises at the same step.
     """
     as_plant(plant)
     G = getattr(law, "gain", None)
@@ -574,11 +471,33 @@ def simulate_batch(plant: Plant, law: Any, x0s, steps: int, y_ref=None, u_histor
     inputs = np.empty((batch, steps + d - 1, nu))  # u(j) at index j + d - 1
     inputs[:, : d - 1] = hist[:, ::-1]
     xs[:, 0] = X0
-    for k in range(steps):
-        past = inputs[:, k : k + d - 1][:, ::-1].reshape(batch, -1)  # u(k-1), ..., u(k-d+1)
-        u = xs[:, k] @ Gx.T + past @ Gu.T + reference(k + d) @ Gr.T
-        us[:, k] = u
-        inputs[:, k + d - 1] = u
-        xs[:, k + 1] = xs[:, k] @ plant.A.T + inputs[:, k] @ plant.B.T
+    with np.errstate(over="ignore", invalid="ignore"):  # an overflow is refused below, naming its step and run
+        for k in range(steps):
+            past = inputs[:, k : k + d - 1][:, ::-1].reshape(batch, -1)  # u(k-1), ..., u(k-d+1)
+            u = xs[:, k] @ Gx.T + past @ Gu.T + reference(k + d) @ Gr.T
+            us[:, k] = u
+            inputs[:, k + d - 1] = u
+            xs[:, k + 1] = xs[:, k] @ plant.A.T + inputs[:, k] @ plant.B.T
+    _refuse_overflow(xs, us)
     ys = xs @ plant.C.T
     return BatchTrajectory(x=xs, u=us, y=ys, y_ref=refs, u_history=hist, delay=d, dt=plant.dt)
+
+
+def _refuse_overflow(xs: np.ndarray, us: np.ndarray) -> None:
+    """Raise ``NonFiniteError`` naming the first step (and its run) at which ``u(k)`` or ``x(k+1)`` is not finite.
+
+    The same runs under :func:`simulate` raise at that step; a batch is
+    checked once, after the loop (one pass over the arrays).
+    """
+    if np.isfinite(xs).all() and np.isfinite(us).all():
+        return
+    bad_u = ~np.isfinite(us).all(axis=2)  # (batch, steps): u(k)
+    bad_x = ~np.isfinite(xs[:, 1:]).all(axis=2)  # (batch, steps): x(k+1), computed at step k
+    bad = bad_u | bad_x
+    k = int(np.flatnonzero(bad.any(axis=0))[0])
+    run = int(np.flatnonzero(bad[:, k])[0])
+    what = f"the input u({k})" if bad_u[run, k] else f"the state x({k + 1})"
+    raise NonFiniteError(
+        f"simulate_batch: run {run} (row {run} of x0s) overflowed at step {k}: {what} is not finite. "
+        "Rescale the plant's units, or check that the loop is stable (simulate() raises at the same step)."
+    )

@@ -71,14 +71,34 @@ What OSQP's status does not guarantee, and what the adapter does about it
     ``x <- x - P^+ (P x + q)`` (``P^+`` formed once at setup), kept only if
     the point stays feasible; the status says so.
 
-A solve is judged with OSQP's own unscaled ``prim_res`` and ``dual_res`` at
-the returned point (the same quantities as the checks, without a matrix
-product per step; ``scaled_termination`` must stay off for that, otherwise
-the residuals are computed from the data).
+A solve is judged from the point OSQP returns, never from OSQP's report of
+it: the violation and the stationarity residual are computed from ``x``,
+``y`` and the current data (a few matrix-vector products per step,
+:meth:`~perfect_control.solvers.checker.AnswerChecker.quick_accept`). OSQP's
+``prim_res`` and ``dual_res`` describe the point it computed, which is not
+always the point it returns (a failed update leaves the previous problem's
+answer), so they prove nothing about the answer.
+
+Data OSQP cannot represent
+    OSQP reads a bound of magnitude ``OSQP_INFTY = 1e30`` or more as an
+    absent side and refuses a vector update with ``l > u``, printing an
+    error and keeping the *previous* vectors, so that the next solve returns
+    the previous step's answer with status "solved". Bounds are clipped at
+    ``±1e30`` only on their absent side; a lower side at or above ``1e30``,
+    an upper side at or below ``-1e30`` (e.g. an equality row ``l = u = 1e32``
+    from a state of ``1e32``), and NaN or inf in ``q`` are refused with
+    :class:`~perfect_control.errors.SolverError` naming the entry, and so is
+    any update OSQP reports as failed. The check costs nothing per step: it
+    reads OSQP's exit code of the update and looks at the data only when it
+    is not zero.
 """
 
 from __future__ import annotations
 
+import contextlib
+import io
+import math
+import numbers
 import time
 from dataclasses import dataclass, replace
 from typing import Any
@@ -87,12 +107,12 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from ..errors import InvalidParameterError, SolverError
+from ..errors import InvalidParameterError, InvalidTypeError, SolverError
 from .checker import AnswerChecker, Assessment
 from .checks import primal_violation
-from .contract import QPProblem, QPSolution, QPSolver, SolveRecord
+from .contract import BOUND_CLIP, QPProblem, QPSolution, QPSolver, SolveRecord
 from .kkt import KKTPoint
-from .osqp_shim import PublicCalls, osqp_calls
+from .osqp_shim import PublicCalls, osqp_calls, setting_kinds
 from .silence import silenced
 
 __all__ = ["OSQP_DEFAULTS", "OSQP_FIRST_PASS", "OSQPSolver"]
@@ -117,6 +137,7 @@ OSQP_DEFAULTS: dict[str, Any] = {
 #: default) instead of ten: the checks, not the count, decide whether the point is accurate.
 OSQP_FIRST_PASS: dict[str, Any] = {"eps_abs": 1e-4, "eps_rel": 1e-4, "check_termination": 5, "polish_refine_iter": 3}
 
+_isfinite = math.isfinite
 _SOLVED = osqp.SolverStatus.OSQP_SOLVED
 _UNSOLVED = osqp.SolverStatus.OSQP_UNSOLVED
 _ANSWERED = (_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE, osqp.SolverStatus.OSQP_MAX_ITER_REACHED)
@@ -133,6 +154,25 @@ _NO_ACTIVE_SET = 2
 _POLISHED = 1
 #: Largest problem for which the dense ``P^+`` of the empty-active-set refinement is formed at setup.
 _REFINE_MAX_VARIABLES = 2000
+
+
+#: OSQP's numeric settings and their kinds, for the check of option types.
+_SETTING_KINDS = setting_kinds()
+
+
+def _check_option_types(options: dict, name: str) -> None:
+    """Refuse an OSQP option of the wrong type, naming it (OSQP's own error names none)."""
+    for key, value in options.items():
+        kind = _SETTING_KINDS.get(key)
+        if kind == "float" and (isinstance(value, bool) or not isinstance(value, numbers.Real)):
+            raise InvalidTypeError(
+                f"{name}: the option {key!r} must be a number, got {value!r} of type {type(value).__name__}."
+            )
+        if kind == "int" and not isinstance(value, numbers.Integral):  # bool is one: OSQP's flags are ints
+            raise InvalidTypeError(
+                f"{name}: the option {key!r} must be an integer (True/False for a flag), got {value!r} of type "
+                f"{type(value).__name__}."
+            )
 
 
 @dataclass(frozen=True)
@@ -200,6 +240,7 @@ class OSQPSolver(QPSolver):
                 f"the option 'first_pass' must be True or False, got {first_pass!r}. False runs one pass "
                 "at the accurate settings."
             )
+        _check_option_types(options, name)
         settings = {**OSQP_DEFAULTS, **options, "verbose": bool(verbose)}
         self.settings = settings
         chose_accuracy = "eps_abs" in options or "eps_rel" in options
@@ -210,12 +251,19 @@ class OSQPSolver(QPSolver):
         )
         self._accurate = {k: settings[k] for k in self.first_pass or ()}
         self._own_residual = not settings.get("scaled_termination", False)
+        self._resend = False  # after a refused update: send every vector again, so that OSQP holds the checker's
         try:
             self._set_up()
         except ValueError as exc:  # unknown setting names
             raise InvalidParameterError(f"OSQP refused the options {options!r}: {exc}") from None
-        except osqp.OSQPException as exc:  # e.g. a non-convex P
-            raise SolverError(f"{name} refused the problem at setup (OSQP error {exc.args}).") from None
+        except osqp.OSQPException as exc:  # a setting out of range, or e.g. a non-convex P
+            reason = "; ".join(line.strip().rstrip(".") for line in self._setup_said.splitlines() if "ERROR" in line)
+            if "settings validation" in reason.lower() or "validate_settings" in reason:
+                raise InvalidParameterError(
+                    f"OSQP refused the options {options!r}: {reason or exc.args}. See OSQP's documentation of "
+                    "its settings for the allowed ranges."
+                ) from None
+            raise SolverError(f"{name} refused the problem at setup (OSQP error {exc.args}: {reason}).") from None
         n = problem.n_variables
         self._P_pinv = None
         if 0 < n <= _REFINE_MAX_VARIABLES:  # one eigendecomposition: P^+ and, without equality rows, mu
@@ -230,15 +278,20 @@ class OSQPSolver(QPSolver):
         checker, problem = self.checker, self.problem
         self._osqp = osqp.OSQP()
         self._quiet = silenced(not self.verbose, fds=())  # OSQP's Python build prints through sys.stdout
-        with silenced(not self.verbose):
-            self._osqp.setup(
-                sp.triu(problem.P, format="csc"),
-                checker.q,
-                sp.csc_matrix(problem.A),
-                checker.l,
-                checker.u,
-                **{**self.settings, **(self.first_pass or {})},
-            )
+        said = io.StringIO()  # what OSQP prints about a refused setup: the reason, which its exception lacks
+        quiet_reason = contextlib.redirect_stdout(said) if not self.verbose else contextlib.nullcontext()
+        try:
+            with silenced(not self.verbose), quiet_reason:
+                self._osqp.setup(
+                    sp.triu(problem.P, format="csc"),
+                    checker.q,
+                    sp.csc_matrix(problem.A),
+                    checker.l,
+                    checker.u,
+                    **{**self.settings, **(self.first_pass or {})},
+                )
+        finally:
+            self._setup_said = said.getvalue()
         self._calls = osqp_calls(self._osqp)  # the per-step calls (compiled object or public API)
 
     # ------------------------------------------------------------ copies and pickles
@@ -279,25 +332,23 @@ class OSQPSolver(QPSolver):
         """
         checker = self.checker
         checker.take(q, l, u)
-        if q is not None or l is not None or u is not None:  # l, u clipped at BOUND_CLIP = OSQP_INFTY, as OSQP does
-            self._calls.update(
-                q=q, l=None if l is None else checker.l_clipped, u=None if u is None else checker.u_clipped
-            )
-        x, y, info, elapsed = self._run()
-        if info.status_val == _SOLVED and info.status_polish == _POLISHED and self._own_residual:
+        x, y, info, elapsed = self._run((q, l, u) if q is not None or l is not None or u is not None else None)
+        polish = info.status_polish
+        if info.status_val == _SOLVED and polish != _NO_ACTIVE_SET:  # (without an active set: the Newton step)
             t0 = time.perf_counter()
-            estimate = checker.quick_accept(x, y, info.prim_res, info.dual_res)
-            if estimate is not None:  # the per-step path: a polished point that the cheap bound accepts
+            accepted = checker.quick_accept(x, y)  # from the point: OSQP's own residuals are not evidence
+            if accepted is not None:  # the per-step path: a point that the cheap bound accepts
+                estimate, violation, stationarity, objective = accepted
                 record = SolveRecord(
                     self.name,
-                    info.status,
+                    info.status if polish == _POLISHED else info.status + _POLISH_TEXT.get(polish, ""),
                     True,
                     info.iter,
-                    info.obj_val,
-                    info.prim_res,
-                    info.dual_res,
+                    objective,
+                    violation,
+                    stationarity,
                     elapsed + (time.perf_counter() - t0),
-                    {"status_val": _SOLVED, "status_polish": _POLISHED},
+                    {"status_val": _SOLVED, "status_polish": polish},
                     estimate,
                     "",
                 )
@@ -323,27 +374,79 @@ class OSQPSolver(QPSolver):
             )
         )
 
-    def _run(self) -> tuple[np.ndarray, np.ndarray, Any, float]:
-        """One OSQP solve from its current state: ``(x, y, info, seconds)``."""
+    def _update(self, q, l, u) -> None:
+        """Hand OSQP the new vectors (the checker's clipped bounds); raise if OSQP refuses them.
+
+        OSQP refuses an update it cannot represent (see the module docstring)
+        with a non-zero exit code and keeps its previous vectors; the checker
+        already holds the new ones, so the next update sends every vector.
+        """
+        checker = self.checker
+        if self._resend:
+            q, l, u = checker.q, checker.l, checker.u
+        if q is not None and not _isfinite(q.dot(q)) and not np.isfinite(q).all():  # OSQP does not check q
+            self._resend = True
+            raise SolverError(f"{self.name} refused the data of this solve: {self._unrepresentable()}")
+        code = self._calls.update(
+            q=q, l=None if l is None else checker.l_clipped, u=None if u is None else checker.u_clipped
+        )
+        self._resend = bool(code)
+        if code:
+            raise SolverError(f"{self.name} refused the data of this solve: {self._unrepresentable()}")
+
+    def _unrepresentable(self) -> str:
+        """Why OSQP refused the checker's current vectors, naming the first bad entry."""
+        checker = self.checker
+        q, l, u = checker.q, checker.l, checker.u
+        bad_q = ~np.isfinite(q)
+        if bad_q.any():
+            i = int(np.flatnonzero(bad_q)[0])
+            return (
+                f"q[{i}] = {q[i]} is not finite (the step's data overflowed: rescale the plant's units). "
+                "OSQP kept the previous problem, whose answer is not this one's."
+            )
+        with np.errstate(invalid="ignore"):
+            low = ~(l < BOUND_CLIP)  # a lower side OSQP cannot hold (NaN too)
+            high = ~(u > -BOUND_CLIP)
+        for name, mask, vec in (("l", low, l), ("u", high, u)):
+            if mask.any():
+                i = int(np.flatnonzero(mask)[0])
+                side = "lower" if name == "l" else "upper"
+                return (
+                    f"the {side} bound {name}[{i}] = {vec[i]:.3g} lies beyond OSQP's infinity ±{BOUND_CLIP:.0e}, "
+                    f"where OSQP reads a bound as absent (l = {l[i]:.3g}, u = {u[i]:.3g}), so it cannot represent "
+                    "this problem; the data are too large (e.g. a state of that size): rescale the plant's units. "
+                    "OSQP kept the previous problem, whose answer is not this one's."
+                )
+        return (
+            "OSQP's update of the vectors failed (it validates l <= u); it kept the previous problem, whose answer "
+            "is not this one's."
+        )
+
+    def _run(self, vectors: tuple | None = None) -> tuple[np.ndarray, np.ndarray, Any, float]:
+        """One OSQP solve from its current state, after the update of ``vectors`` (``(q, l, u)``, ``None`` for
+        none): ``(x, y, info, seconds)``."""
         calls = self._calls
-        with self._quiet:  # OSQP's polish prints even with verbose=False
+        with self._quiet:  # OSQP's polish prints even with verbose=False, and so does a refused update
+            if vectors is not None or self._resend:
+                self._update(*(vectors or (None, None, None)))
             t0 = time.perf_counter()
-            calls.solve()
+            try:
+                calls.solve()
+            except Exception as exc:  # noqa: BLE001 - OSQP's own exception, or a library's below it: a failed solve
+                nan = np.full(self.checker.q.size, np.nan)
+                status = f"error: {type(exc).__name__}: {exc}"
+                self.checker.finish(nan, None, status=status, ok=False, iterations=None, solve_time=0.0, raw=exc)
             elapsed = time.perf_counter() - t0
         x, y, info = calls.result()
         return x, y, info, elapsed
-
-    def _residuals(self, info) -> tuple[float | None, float | None]:
-        """OSQP's ``(dual_res, prim_res)`` when they are the unscaled residuals of the checks, else ``None``."""
-        return (info.dual_res, info.prim_res) if self._own_residual else (None, None)
 
     def _checked(self, x: np.ndarray, y: np.ndarray, info, elapsed: float, *, final: bool) -> _Pass:
         """Read OSQP's info, finish an unpolished optimum, check; on the final pass, recover a refused answer."""
         status_val, polish = info.status_val, info.status_polish
         solved = status_val == _SOLVED
         status = info.status + _POLISH_TEXT.get(polish, "") if solved else info.status
-        objective = info.obj_val
-        dual_res, violation = self._residuals(info)
+        objective = None  # computed from the returned point
         iterations = info.iter
         checker = self.checker
         if solved and polish == _NO_ACTIVE_SET and self._P_pinv is not None:
@@ -353,9 +456,8 @@ class OSQPSolver(QPSolver):
             refined = x - self._P_pinv @ (checker.P @ x + checker.q)
             if primal_violation(checker.A, refined, checker.l, checker.u) <= checker.primal_tolerance:
                 x, status = refined, status[:-1] + ", refined by a Newton step)"
-                objective = dual_res = violation = None  # recomputed from the data for the refined point
         t0 = time.perf_counter()
-        assessment = checker.assess(x, y, ok=solved, dual_residual=dual_res, violation=violation, refine=final)
+        assessment = checker.assess(x, y, ok=solved, refine=final)
         found = self._adopt(assessment.kkt_point)  # the checks measured x against it: take the exact point
         if found is not None:
             x, y, what, assessment = found
@@ -401,8 +503,7 @@ class OSQPSolver(QPSolver):
         iterations += info.iter
         if info.status_val == _SOLVED:
             cold = f"{status}; re-solved cold: {info.status}{_POLISH_TEXT.get(info.status_polish, '')}"
-            dual_res, violation = self._residuals(info)
-            checked = checker.assess(x_c, y_c, ok=True, dual_residual=dual_res, violation=violation)
+            checked = checker.assess(x_c, y_c, ok=True)
             found = self._adopt(checked.kkt_point)
             if found is None and checked.accepted:
                 return x_c, y_c, cold, iterations, checked
