@@ -119,6 +119,10 @@ class MPC:
         ``None`` or ``∓inf`` for none). The first rate is ``u(k) - u(k-1)``.
     y_min, y_max:
         Bounds on the predicted outputs.
+    terminal_y_min, terminal_y_max:
+        Bounds on the last predicted output ``y(k+d+N-1)`` only (on top of
+        ``y_min``, ``y_max``; the tighter side holds there), hard or softened
+        as the other output bounds are (``output_constraints``). ``None``: none.
     output_constraints:
         ``"soft"`` (default): a slack ``s >= 0`` per bounded output and step,
         ``y_min - s <= y <= y_max + s``, penalised by ``soft_weight * (s + s^2)``
@@ -240,6 +244,8 @@ class MPC:
         soft_stages: str = "auto",
         u_ref=None,
         target: str | None = None,
+        terminal_y_min=None,
+        terminal_y_max=None,
     ) -> None:
         from ..solvers import make_solver  # looked up at call time: CasADi and the solvers load lazily
 
@@ -262,6 +268,8 @@ class MPC:
             y_max=y_max,
             output_constraints=output_constraints,
             soft_weight=soft_weight,
+            terminal_y_min=terminal_y_min,
+            terminal_y_max=terminal_y_max,
         )
         two_stage = self.bounds.output_constraints == "soft" and self.bounds.bounded_outputs.size
         require_memory(
@@ -519,6 +527,7 @@ class MPC:
             "horizon": self.horizon,
             **self.weights.describe(),
             **{k: side(getattr(b, k)) for k in ("u_min", "u_max", "du_min", "du_max", "y_min", "y_max")},
+            **{k: None if getattr(b, k) is None else side(getattr(b, k)) for k in ("terminal_y_min", "terminal_y_max")},
             "output_constraints": b.output_constraints,
             "soft_weight": b.soft_weight,
             "soft_stages": self.soft_stages,

@@ -89,10 +89,10 @@ def _condensed_work(plant: Plant, N: int, bounds: MPCBounds) -> tuple[float, flo
     """
     nU, nu = N * plant.nu, plant.nu
     n_theta = plant.n + (plant.delay - 1) * nu + N * plant.ny + nu
-    yb = bounds.bounded_outputs
     soft = default_variant(bounds) == "penalty"
-    m_out = N * len(yb)
-    sides = N * (np.isfinite(bounds.y_min[yb]).sum() + np.isfinite(bounds.y_max[yb]).sum())
+    lo, hi = bounds.output_bound_arrays(N)
+    m_out = int(np.count_nonzero(np.isfinite(lo) | np.isfinite(hi)))  # bounded (step, output) pairs
+    sides = int(np.isfinite(lo).sum() + np.isfinite(hi).sum())
     m_rows = N * (len(bounds.bounded_inputs) + len(bounds.rate_bounded_inputs)) + (int(sides) if soft else m_out)
     m_small = m_rows - (int(sides) if soft else m_out) + (m_out if soft else 0)
     dense = nU + (int(sides) if soft else m_out)

@@ -74,8 +74,8 @@ class MPCPlan:
         Non-zero only where a soft bound had to give way (hard bounds are met
         to solver tolerance or the solve raised :class:`InfeasibleError`).
         """
-        b = self._bounds
-        return np.maximum(0.0, np.maximum(self.y - b.y_max, b.y_min - self.y))
+        lo, hi = self._bounds.output_bound_arrays(self.horizon)
+        return np.maximum(0.0, np.maximum(self.y - hi, lo - self.y))
 
     @property
     def output_violation(self) -> float:

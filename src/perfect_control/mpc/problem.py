@@ -429,12 +429,13 @@ def _output_rows(rows: _RowBlocks, form: _Formulation, bounds: MPCBounds, soft: 
 
     Returns the slice of the hard output rows (empty when ``soft``).
     """
-    L, yb = form.layout, bounds.bounded_outputs
-    if not yb.size:
+    L = form.layout
+    lo_all, hi_all = (a.reshape(-1) for a in bounds.output_bound_arrays(L.N))
+    idx = np.flatnonzero(np.isfinite(lo_all) | np.isfinite(hi_all))  # bounded (step, output) pairs, time-major
+    if not idx.size:
         return slice(0, 0)
-    idx = _tiled_index(L.N, L.ny, yb)
     Ysel, Yth = form.Yz[idx], form.Ytheta[idx]
-    lo, hi = np.tile(bounds.y_min[yb], L.N), np.tile(bounds.y_max[yb], L.N)
+    lo, hi = lo_all[idx], hi_all[idx]
     if not soft:
         return rows.add(rows.core(Ysel), lo, hi, -Yth, -Yth)
     ns = rows.n_slack
@@ -455,9 +456,10 @@ def _assemble(form: _Formulation, weights: MPCWeights, bounds: MPCBounds, varian
     if variant not in VARIANTS:
         raise InvalidParameterError(f"variant must be one of {VARIANTS}, got {variant!r}.")
     L = form.layout
-    yb = bounds.bounded_outputs
-    soft = variant != "hard" and yb.size > 0
-    ns = L.N * len(yb) if soft else 0  # one slack per bounded output and step
+    lo_all, hi_all = bounds.output_bound_arrays(L.N)
+    n_bounded = int(np.count_nonzero(np.isfinite(lo_all) | np.isfinite(hi_all)))
+    soft = variant != "hard" and n_bounded > 0
+    ns = n_bounded if soft else 0  # one slack per bounded output and step
     rho = 1.0 if variant == "violation" else bounds.soft_weight
     if soft and not np.isfinite(rho):
         raise InvalidParameterError(

@@ -150,6 +150,10 @@ class MPCBounds:
         ``"soft"`` (slack variables with penalty ``soft_weight``) or ``"hard"``.
     soft_weight:
         The exact-penalty weight ``rho`` of the slacks, cost ``rho (s + s^2)``.
+    terminal_y_min, terminal_y_max: (ny,) or None
+        Bounds on the last predicted output ``y(k+d+N-1)`` only, on top of
+        ``y_min``, ``y_max`` (the tighter side holds there), imposed as the
+        other output bounds are (``output_constraints``). ``None``: none.
     """
 
     u_min: np.ndarray
@@ -160,6 +164,8 @@ class MPCBounds:
     y_max: np.ndarray
     output_constraints: str
     soft_weight: float
+    terminal_y_min: np.ndarray | None = None
+    terminal_y_max: np.ndarray | None = None
 
     @property
     def bounded_inputs(self) -> np.ndarray:
@@ -173,8 +179,20 @@ class MPCBounds:
 
     @property
     def bounded_outputs(self) -> np.ndarray:
-        """Indices of outputs with a finite bound on either side."""
-        return np.flatnonzero(np.isfinite(self.y_min) | np.isfinite(self.y_max))
+        """Indices of outputs with a finite bound on either side, at some step (terminal bounds included)."""
+        finite = np.isfinite(self.y_min) | np.isfinite(self.y_max)
+        for side in (self.terminal_y_min, self.terminal_y_max):
+            finite = finite if side is None else finite | np.isfinite(side)
+        return np.flatnonzero(finite)
+
+    def output_bound_arrays(self, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(lo, hi)``, each (N, ny): the bounds on ``y(k+d+i)``, the terminal ones intersected at the last row."""
+        lo, hi = np.tile(self.y_min, (horizon, 1)), np.tile(self.y_max, (horizon, 1))
+        if self.terminal_y_min is not None:
+            lo[-1] = np.maximum(lo[-1], self.terminal_y_min)
+        if self.terminal_y_max is not None:
+            hi[-1] = np.minimum(hi[-1], self.terminal_y_max)
+        return lo, hi
 
 
 def _soft_weight(value: Any) -> float:
@@ -194,12 +212,16 @@ def mpc_bounds(
     y_max=None,
     output_constraints: str = "soft",
     soft_weight: float = np.inf,
+    terminal_y_min=None,
+    terminal_y_max=None,
 ) -> MPCBounds:
     """Validate the bounds: scalars or vectors, ``None`` or ``∓inf`` for an absent side.
 
     ``min > max``, wrong lengths, NaN, or an infinity on the wrong side raise
     the classes of :func:`~perfect_control._validation.as_bounds` at once,
-    not at the first solve.
+    not at the first solve. ``terminal_y_min``, ``terminal_y_max`` bound the
+    last predicted output only (see :class:`MPCBounds`); with ``y_min``,
+    ``y_max`` they must leave a non-empty interval there.
     """
     if output_constraints not in OUTPUT_CONSTRAINT_KINDS:
         raise InvalidParameterError(
@@ -209,6 +231,16 @@ def mpc_bounds(
     u_lo, u_hi = as_bounds(u_min, u_max, ("u_min", "u_max"), plant.nu, per=inputs)
     du_lo, du_hi = as_bounds(du_min, du_max, ("du_min", "du_max"), plant.nu, per=inputs)
     y_lo, y_hi = as_bounds(y_min, y_max, ("y_min", "y_max"), plant.ny, per=outputs)
+    t_lo = t_hi = None
+    if terminal_y_min is not None or terminal_y_max is not None:
+        names = ("terminal_y_min", "terminal_y_max")
+        t_lo, t_hi = as_bounds(terminal_y_min, terminal_y_max, names, plant.ny, per=outputs)
+        empty = np.flatnonzero(np.maximum(y_lo, t_lo) > np.minimum(y_hi, t_hi))
+        if empty.size:
+            raise InvalidParameterError(
+                f"the terminal output bounds and y_min, y_max leave no value for output {int(empty[0])} at the "
+                "last predicted step: the tighter lower side exceeds the tighter upper one."
+            )
     return MPCBounds(
         u_min=u_lo,
         u_max=u_hi,
@@ -218,6 +250,8 @@ def mpc_bounds(
         y_max=y_hi,
         output_constraints=output_constraints,
         soft_weight=_soft_weight(soft_weight),
+        terminal_y_min=t_lo,
+        terminal_y_max=t_hi,
     )
 
 
