@@ -76,3 +76,40 @@ def test_bad_targets_are_refused():
         steady_state_target(integrator, [1.0], u_min=-1.0, u_max=1.0)
     x_s, u_s = steady_state_target(integrator, [2.0])
     assert np.allclose(x_s, [2.0]) and np.allclose(u_s, [0.0], atol=1e-12)
+
+
+# --------------------------------------------------------------------------- callable u_ref
+def test_callable_u_ref_is_the_preview_of_its_values():
+    """A callable ``j -> u_ref(j)`` gives the same plans as the preview array of its values at k, ..., k+N-1,
+    with k the number of control calls (the loop's time inside simulate)."""
+    from perfect_control.core.examples import paper_example
+
+    plant, x0 = paper_example("C")
+    N, steps = 4, 6
+
+    def u_ref(j):
+        return 0.01 * np.array([1.0, -1.0, 0.5, 0.0]) * (1 + j)
+
+    table = np.array([u_ref(j) for j in range(steps + N)])
+    with_fn = MPC(plant, N, R=0.1, u_ref=u_ref)
+    assert with_fn.settings()["u_ref"].startswith("callable")
+    traj = simulate(plant, with_fn, x0, steps, y_ref=np.ones(plant.ny))
+    assert with_fn.k == steps
+    by_array = MPC(plant, N, R=0.1)
+    for k in range(steps):  # the preview array of each step, passed per call
+        xk, up = traj.x[k], np.vstack([np.zeros((plant.delay - 1, plant.nu)), traj.u])[k : k + plant.delay - 1][::-1]
+        u = by_array.control(xk, up, np.ones(plant.ny), u_ref=table[k : k + N])
+        np.testing.assert_allclose(traj.u[k], u, atol=1e-7)
+    # k explicit in plan, and a callable per call
+    plan = MPC(plant, N, R=0.1).plan(x0, None, None, u_ref=u_ref, k=3)
+    np.testing.assert_allclose(plan.u_target, table[3 : 3 + N])
+    with_fn.reset()
+    assert with_fn.k == 0
+
+
+def test_callable_u_ref_with_a_wrong_shape_is_refused():
+    from perfect_control.core.examples import paper_example
+
+    plant, _ = paper_example("C")
+    with pytest.raises(InvalidParameterError, match=r"u_ref\(0\)"):
+        MPC(plant, 3, R=0.1, u_ref=lambda j: np.zeros(2))

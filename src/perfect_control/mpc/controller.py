@@ -99,6 +99,13 @@ RELAX_ABSOLUTE = 1e-9
 SOFT_STAGES = ("auto", "always")
 
 
+def _describe_target(u_ref) -> list | str:
+    """An input target as plain data: its rows, or ``"callable <name>"``."""
+    if callable(u_ref):
+        return f"callable {getattr(u_ref, '__qualname__', type(u_ref).__name__)}"
+    return u_ref.tolist()
+
+
 class MPC:
     """Constrained MPC with the common ``control(x, u_past, y_ref) -> u`` method.
 
@@ -168,7 +175,10 @@ class MPC:
     u_ref:
         An input target: the input term of the cost becomes ``||u - u_ref||^2_R``.
         A vector (held over the horizon) or a preview (T, nu) whose rows are
-        ``u_ref(k), u_ref(k+1), ...`` (the last held). :meth:`plan` and
+        ``u_ref(k), u_ref(k+1), ...`` (the last held), or a callable ``j -> u_ref(j)``
+        evaluated at ``k, ..., k+N-1`` (``k`` the number of :meth:`control` calls since
+        construction or :meth:`reset`, so within :func:`~perfect_control.core.simulate.simulate`
+        the loop's time, as for a callable ``y_ref``). :meth:`plan` and
         :meth:`control` take one per call too. See :mod:`perfect_control.mpc.targets`.
     target:
         ``"steady-state"``: the input target of each previewed reference row is
@@ -306,7 +316,11 @@ class MPC:
                 + "."
             )
         self.target = target
-        self.u_ref = None if u_ref is None else as_input_target(u_ref, plant.nu, N)
+        self.u_ref = None if u_ref is None else as_input_target(u_ref, plant.nu, N)  # a callable: checked at k = 0
+        if callable(u_ref):
+            self.u_ref = u_ref
+        #: The time index of the next :meth:`control` call (the ``k`` of a callable ``u_ref``).
+        self.k = 0
         self._targets = None if target is None else SteadyStateTarget(plant, w.Q, b.u_min, b.u_max)
         self.last_plan: MPCPlan | None = None
         self._last_record: SolveRecord | None = None
@@ -363,6 +377,7 @@ class MPC:
     def reset(self, u_prev=None) -> None:
         """Forget the remembered last input (``d = 1``): set it to ``u_prev`` (default zero)."""
         self._u_last = np.zeros(self.plant.nu) if u_prev is None else np.array(self.plant.check_input(u_prev, "u_prev"))
+        self.k = 0
         self.last_plan = None
         self._last_record = None
 
@@ -385,10 +400,10 @@ class MPC:
             return self._u_last
         return self.plant.check_input(u_prev, "u_prev")
 
-    def _input_target(self, r: np.ndarray, u_ref) -> np.ndarray | None:
+    def _input_target(self, r: np.ndarray, u_ref, k: int) -> np.ndarray | None:
         """The (N, nu) input target of this step: the call's ``u_ref``, the steady-state target, or the set one."""
-        if u_ref is not None:
-            return as_input_target(u_ref, self.plant.nu, self.horizon)
+        if u_ref is not None or callable(self.u_ref):
+            return as_input_target(self.u_ref if u_ref is None else u_ref, self.plant.nu, self.horizon, k)
         if self._targets is not None:
             return self._targets.inputs(r)
         return self.u_ref
@@ -400,7 +415,7 @@ class MPC:
         q, lo, hi = self.qp.vectors(theta)
         return q + dq, lo, hi
 
-    def plan(self, x, u_past=None, y_ref=None, *, u_prev=None, u_ref=None) -> MPCPlan:
+    def plan(self, x, u_past=None, y_ref=None, *, u_prev=None, u_ref=None, k=None) -> MPCPlan:
         """Solve the MPC problem at state ``x(k)``: the planned inputs and predicted outputs.
 
         Parameters
@@ -417,7 +432,11 @@ class MPC:
             input :meth:`control` returned last. :meth:`plan` itself remembers nothing.
         u_ref:
             An input target for this call (vector or (T, nu) preview), in
-            place of the controller's ``u_ref`` or steady-state target.
+            place of the controller's ``u_ref`` or steady-state target; a callable is
+            evaluated at ``k, ..., k+N-1``.
+        k:
+            The time index of a callable ``u_ref``; default :attr:`k`, the number of
+            :meth:`control` calls since construction or :meth:`reset`.
 
         Raises
         ------
@@ -433,7 +452,7 @@ class MPC:
         prev = self._previous_input(up, u_prev)
         qp = self.qp
         theta = qp.theta(x, up, r, prev)
-        U_ref = self._input_target(r, u_ref)
+        U_ref = self._input_target(r, u_ref, self.k if k is None else as_positive_int(k, "k", minimum=0))
         dq = None if U_ref is None else input_target_q(self.weights.R, U_ref, qp.problem.P.shape[0])
         first = None
         try:
@@ -500,12 +519,13 @@ class MPC:
         self.soft_counts["one_qp"] += 1
         return sol
 
-    def control(self, x, u_past=None, y_ref=None, *, u_prev=None, u_ref=None) -> np.ndarray:
+    def control(self, x, u_past=None, y_ref=None, *, u_prev=None, u_ref=None, k=None) -> np.ndarray:
         """The input ``u(k)``: the first move of :meth:`plan` (receding horizon).
 
         For ``d = 1`` the returned input is remembered as ``u(k-1)`` of the next call.
         """
-        u = self.plan(x, u_past, y_ref, u_prev=u_prev, u_ref=u_ref).u[0].copy()
+        u = self.plan(x, u_past, y_ref, u_prev=u_prev, u_ref=u_ref, k=k).u[0].copy()
+        self.k = (self.k if k is None else k) + 1
         if self.plant.delay == 1:
             self._u_last = u
         return u
@@ -534,7 +554,7 @@ class MPC:
             "formulation": self.formulation,
             "solver": self.solver_name,
             "target": self.target,
-            "u_ref": None if self.u_ref is None else self.u_ref.tolist(),
+            "u_ref": None if self.u_ref is None else _describe_target(self.u_ref),
         }
 
     def __repr__(self) -> str:

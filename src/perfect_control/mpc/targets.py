@@ -130,9 +130,19 @@ class SteadyStateTarget:
         return np.vstack([self.input_for(row) for row in y_ref])
 
 
-def as_input_target(u_ref: Any, nu: int, horizon: int) -> np.ndarray:
-    """``u_ref`` as an (N, nu) array: a vector held over the horizon, or a preview (T, nu) whose first N rows
-    are used (the last held when T < N)."""
+def as_input_target(u_ref: Any, nu: int, horizon: int, k: int = 0) -> np.ndarray:
+    """``u_ref`` as an (N, nu) array: a vector held over the horizon, a preview (T, nu) whose first N rows
+    are used (the last held when T < N), or a callable ``j -> u_ref(j)`` evaluated at ``j = k, ..., k+N-1``
+    (``k`` the controller's time index, as :func:`~perfect_control.core.simulate.simulate` evaluates a
+    callable ``y_ref``)."""
+    if callable(u_ref):
+        rows = []
+        for j in range(k, k + horizon):
+            row = np.asarray(u_ref(j), dtype=float)
+            if row.shape != (nu,):
+                raise InvalidParameterError(f"u_ref({j}) must be a vector of {nu} inputs, got shape {row.shape}.")
+            rows.append(row)
+        u_ref = np.vstack(rows)
     arr = np.asarray(u_ref, dtype=float)
     if arr.ndim == 1 and arr.size == nu:
         return np.tile(arr, (horizon, 1))
