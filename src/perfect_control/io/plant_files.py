@@ -193,21 +193,7 @@ def read_plant_file(path: str | Path) -> PlantSpec:
         # Plant's messages begin with the name of the matrix at fault ("B must have shape ...").
         field = str(exc).split(" ", 1)[0]
         raise PlantFileError(path, field if field in _REQUIRED else None, str(exc)) from None
-    sizes = {"n": plant.n, "nu": plant.nu, "ny": plant.ny}
-    x0 = _vector(path, "x0", data["x0"], "n", plant.n) if "x0" in data else np.zeros(plant.n)
-    x0.setflags(write=False)
-    bounds = {
-        key: _vector(path, key, data[key], size, sizes[size], bound=True)
-        for key, size in _BOUND_KEYS.items()
-        if key in data
-    }
-    for low, high in (("u_min", "u_max"), ("du_min", "du_max"), ("y_min", "y_max")):
-        if low in bounds and high in bounds and np.any(bounds[low] > bounds[high]):
-            i = int(np.argmax(bounds[low] > bounds[high]))
-            raise PlantFileError(
-                path, low, f"entry {i} is {bounds[low][i]:g}, above {high}[{i}] = {bounds[high][i]:g}; swap them"
-            )
-    return PlantSpec(plant=plant, x0=x0, source=str(path), **bounds)
+    return _spec(path, data, plant)
 
 
 def _model_spec(path: Path, data: dict[str, Any]) -> PlantSpec:
@@ -227,6 +213,11 @@ def _model_spec(path: Path, data: dict[str, Any]) -> PlantSpec:
         plant = plant_from_fields(fields, data.get("name", path.stem), data.get("description", ""))
     except FieldProblem as exc:
         raise PlantFileError(path, exc.field, exc.problem) from None
+    return _spec(path, data, plant)
+
+
+def _spec(path: Path, data: dict[str, Any], plant: Plant) -> PlantSpec:
+    """The file's ``x0`` (the model's state, lifted, or the realised one) and bounds, checked against ``plant``."""
     sizes = {"n": plant.n, "nu": plant.nu, "ny": plant.ny}
     x0 = np.zeros(plant.n)
     if "x0" in data:
