@@ -55,6 +55,7 @@ see :mod:`perfect_control.mpc.relations`.
 from __future__ import annotations
 
 import copy
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -520,7 +521,7 @@ class MPC:
             _weights=self.weights,
             _bounds=self.bounds,
             u_target=U_ref,
-            settings=self.settings(),
+            settings=self._settings,
         )
         self.last_plan = plan
         return plan
@@ -553,6 +554,12 @@ class MPC:
         """An independent controller: ``copy.copy`` is ``copy.deepcopy``
         (no solver, warm start or remembered input is shared)."""
         return copy.deepcopy(self)
+
+    @cached_property
+    def _settings(self) -> dict[str, Any]:
+        """:meth:`settings` computed once: the settings do not change after construction, and every plan
+        refers to this one dict (read it, do not modify it)."""
+        return self.settings()
 
     def settings(self) -> dict[str, Any]:
         """Every setting in use, as plain data: horizon, weights (matrices as lists), bounds (``None`` for

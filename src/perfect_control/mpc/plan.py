@@ -37,7 +37,8 @@ class MPCPlan:
         The input target ``u_ref`` of the cost ``||u - u_ref||^2_R`` (given, or
         the steady-state target), ``None`` without one.
     settings:
-        The controller's :meth:`MPC.settings` at the solve (horizon, weights, bounds, ...).
+        The controller's :meth:`MPC.settings` (horizon, weights, bounds, ...): one dict shared by the
+        controller's plans, computed once (read it, do not modify it).
 
     The predicted outputs :attr:`y`, the :attr:`cost` and the
     :attr:`output_violation` are computed on first access.
