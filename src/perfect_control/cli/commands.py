@@ -217,6 +217,12 @@ def cmd_diagnose(args) -> int:
             "output_tracking": diag.output_tracking,
             "theorem_conditions": diag.theorem_conditions,
             "controllable": diag.controllable,
+            "output_deadbeat": diag.output_deadbeat,
+            "state_deadbeat": diag.state_deadbeat,
+            "nilpotent": diag.nilpotent,
+            "spectral_radius": diag.spectral_radius,
+            "stable": diag.stable,
+            "stability": diag.stability,
             "deadbeat_steps": steps,
             "closed_loop_poles": [[float(p.real), float(p.imag)] for p in poles],
         }
@@ -238,9 +244,8 @@ def cmd_diagnose(args) -> int:
             "returns an m-fold zero pole perturbed by about eps^(1/m))"
         )
         return EXIT_OK
-    largest = np.abs(poles).max()
-    stability = "stable: every |pole| < 1" if largest < 1 else "UNSTABLE: a pole has |pole| >= 1"
-    print(f"closed-loop poles, largest first (largest |pole| = {largest:.3e}, {stability}):")
+    print(diag.stability)
+    print("closed-loop poles, largest first:")
     for line in _format_poles(poles):
         print(f"  {line}")
     return EXIT_OK

@@ -30,6 +30,18 @@ With ``M = C B``:
   rounding has rank 0, and the law then gives ``u = 0``. ``rank B``,
   ``rank C`` and the controllability rank use the rule relative to the
   matrix itself.
+- *the closed loop* (beyond the paper): with ``Phi = (I - B X C) A``, the
+  law's loop on ``xi(k) = x(k+d-1)``, and ``T = [A^(d-1), A^(d-2) B, ...,
+  B]``, the loop is *output deadbeat* (``y(k) = 0`` for ``k >= d``, every
+  initial state and history, ``y_ref = 0``) iff ``C Phi^j T = 0`` for
+  ``j = 1..n``; *state deadbeat* (eq. 26: ``x(k) = 0`` for ``k >= d``) iff
+  ``Phi T = 0``; *nilpotent* iff ``Phi^n T = 0``. Each ``= 0`` is decided
+  against the rounding of the norms involved
+  (:mod:`perfect_control.core._closed_loop` states the tolerance). The
+  augmented closed loop's poles are ``eig(Phi)`` and ``(d-1) nu`` zeros; the
+  loop is unstable when the spectral radius ``rho(Phi) > 1``. A
+  non-minimum-phase plant makes the law's poles its transmission zeros, and
+  ``diagnose`` says "unstable" with the growth factor.
 """
 
 from __future__ import annotations
@@ -38,8 +50,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._closed_loop import loop_tests
 from .delays import DelayStructure
-from .inverses import cb_rank, numerical_rank, pinv
+from .inverses import cb_rank, law_inverse, numerical_rank, pinv
 from .plant import Plant
 
 __all__ = ["Diagnosis", "diagnose"]
@@ -89,6 +102,26 @@ class Diagnosis:
         How the state was built (:class:`~perfect_control.core.delays.DelayStructure`):
         the model's states, the delay-line states, the per-channel dead times.
         The ranks above are those of the realised plant the law acts on.
+    output_deadbeat:
+        ``C Phi^j T = 0`` for ``j = 1..n`` with ``Phi = (I - B X C) A``: under
+        the law (``X = M^+``, or the inverse given to :func:`diagnose`) and
+        ``y_ref = 0`` the output is zero from ``k = d`` on, for every initial
+        state and input history.
+    state_deadbeat:
+        ``Phi T = 0`` (eq. 26): the state is zero from ``k = d`` on.
+    nilpotent:
+        ``Phi^n T = 0``: the augmented closed loop is nilpotent (all poles at 0).
+    spectral_radius:
+        ``max |eig(Phi)|``, the largest closed-loop pole modulus (the other
+        ``(d-1) nu`` poles are 0); exactly 0 for a nilpotent loop, whose
+        computed poles are rounding of zero poles.
+    stable:
+        ``spectral_radius < 1`` (beyond a relative band of ``1e-9`` around 1).
+    stability:
+        The verdict in words: ``"unstable: spectral radius 1.067 > 1, ..."``
+        with the growth factor per step and what may help,
+        ``"stable (spectral radius 0.73)"``, or ``"deadbeat: all poles at 0
+        (...)"``.
     """
 
     n: int
@@ -109,6 +142,12 @@ class Diagnosis:
     structure: DelayStructure | None = None
     rank_rule_CB: str = ""
     settles_at_projection: bool = False
+    output_deadbeat: bool = False
+    state_deadbeat: bool = False
+    nilpotent: bool = False
+    spectral_radius: float = float("nan")
+    stable: bool = False
+    stability: str = ""
 
     @property
     def sigma_above_tolerance(self) -> float:
@@ -175,6 +214,12 @@ class Diagnosis:
             ("deadbeat guaranteed (y_ref = 0)", yes[self.deadbeat_guaranteed]),
             ("controllable (Remark 1)", yes[self.controllable]),
         ]
+        if self.stability:
+            rows += [
+                ("closed loop (law, y_ref = 0)", self.stability),
+                ("output zero from k = d", yes[self.output_deadbeat]),
+                ("state zero from k = d (eq. 26)", yes[self.state_deadbeat]),
+            ]
         if self.structure is not None and (self.structure.delay_states or self.structure.dt is not None):
             rows.append(("state (realised)", str(self.structure)))
         width = max(len(k) for k, _ in rows)
@@ -200,8 +245,12 @@ def _controllability_matrix(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     return np.hstack(blocks)
 
 
-def diagnose(plant: Plant, tol: float | None = None) -> Diagnosis:
+def diagnose(plant: Plant, tol: float | None = None, inverse="pinv") -> Diagnosis:
     """Diagnose ``plant``; ``tol`` overrides the rank threshold for every rank decision.
+
+    ``inverse`` is the law's inverse of ``C B`` the closed-loop tests use,
+    as :class:`~perfect_control.core.law.PerfectControl` takes it
+    (``"pinv"`` by default, or an array, checked there).
 
     Raises
     ------
@@ -216,8 +265,12 @@ def diagnose(plant: Plant, tol: float | None = None) -> Diagnosis:
     rank_CB = decision.rank
     n = plant.n
     theorem = rank_B == n and rank_C == n
-    projector = M @ pinv(M, decision.tolerance)
+    X = pinv(M, decision.tolerance)
+    projector = M @ X
     projector.setflags(write=False)
+    if not (isinstance(inverse, str) and inverse == "pinv"):
+        X = law_inverse(M, inverse, decision.tolerance, rank_CB)
+    loop = loop_tests(plant.A, plant.B, plant.C, X, plant.delay)
     return Diagnosis(
         n=n,
         nu=plant.nu,
@@ -237,4 +290,10 @@ def diagnose(plant: Plant, tol: float | None = None) -> Diagnosis:
         structure=plant.structure,
         rank_rule_CB=decision.rule,
         settles_at_projection=rank_CB == rank_C,
+        output_deadbeat=loop.output_deadbeat,
+        state_deadbeat=loop.state_deadbeat,
+        nilpotent=loop.nilpotent,
+        spectral_radius=loop.spectral_radius,
+        stable=loop.stable,
+        stability=loop.stability,
     )

@@ -50,7 +50,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .._validation import as_matrix, as_nonnegative_float
-from ..errors import NonFiniteError, RankConditionError
+from ..errors import InvalidParameterError, NonFiniteError, RankConditionError
 
 __all__ = [
     "RankDecision",
@@ -63,7 +63,10 @@ __all__ = [
     "pinv",
     "min_norm_right_inverse",
     "least_squares_left_inverse",
+    "law_inverse",
 ]
+
+_NAMED_INVERSES = ("pinv", "min-norm-right")
 
 
 def default_tolerance(sigma: np.ndarray, shape: tuple[int, int]) -> float:
@@ -281,3 +284,50 @@ def least_squares_left_inverse(F, tol: float | None = None) -> np.ndarray:
             f"(expected {F.shape[1]}). Use pinv() for a rank-deficient matrix."
         )
     return pinv(F, tol)
+
+
+def law_inverse(M: np.ndarray, inverse, tol: float, r: int) -> np.ndarray:
+    """The inverse ``X`` of ``M = C B`` the law uses: ``"pinv"``, ``"min-norm-right"`` or a checked array.
+
+    ``tol`` and ``r`` are the threshold and rank of ``M``'s rank decision
+    (:func:`cb_rank`). An array must be a right inverse, ``M X = I``, which
+    needs ``r = ny``.
+
+    Raises
+    ------
+    InvalidParameterError
+        An unknown name.
+    DimensionError
+        An array of the wrong shape.
+    RankConditionError
+        The rank does not allow the inverse asked for, or the array is not one.
+    """
+    ny, nu = M.shape
+    if isinstance(inverse, str):
+        if inverse == "pinv":
+            return pinv(M, tol)
+        if inverse == "min-norm-right":
+            if r != ny:
+                raise RankConditionError(
+                    f"inverse='min-norm-right' needs rank CB = ny = {ny}, but rank CB = {r}. "
+                    "Use inverse='pinv', which is defined for every rank."
+                )
+            return pinv(M, tol)
+        raise InvalidParameterError(
+            f"inverse must be one of {_NAMED_INVERSES} or an array of shape ({nu}, {ny}), got {inverse!r}."
+        )
+
+    X = np.array(as_matrix(inverse, "inverse", (nu, ny)))
+    if r != ny:
+        raise RankConditionError(
+            f"a user-supplied inverse is a right inverse, which needs rank CB = ny = {ny}; rank CB = {r}. "
+            "Use inverse='pinv' for a non-full-rank plant."
+        )
+    residual = np.linalg.norm(M @ X - np.eye(ny), 2)
+    scale = max(1.0, np.linalg.norm(M, 2) * np.linalg.norm(X, 2))
+    if residual > 1e-9 * scale:
+        raise RankConditionError(
+            f"inverse is not a right inverse of CB: ||CB X - I|| = {residual:.3g}. "
+            "Pass X with CB @ X = I (e.g. X = W CB^T (CB W CB^T)^-1 for a weight W > 0)."
+        )
+    return X

@@ -21,15 +21,14 @@ import math
 
 import numpy as np
 
-from .._validation import as_matrix, restore_read_only
-from ..errors import InvalidParameterError, NonFiniteError, RankConditionError
+from .._validation import restore_read_only
+from ..errors import NonFiniteError
 from ._step_inputs import StepInputBuffer
-from .inverses import cb_rank, pinv
+from .inverses import cb_rank, law_inverse
 from .plant import Plant, as_plant
 
 __all__ = ["PerfectControl"]
 
-_NAMED_INVERSES = ("pinv", "min-norm-right")
 _isfinite = math.isfinite
 
 
@@ -126,35 +125,7 @@ class PerfectControl:
 
     @staticmethod
     def _choose_inverse(M: np.ndarray, inverse, tol: float, r: int) -> np.ndarray:
-        ny, nu = M.shape
-        if isinstance(inverse, str):
-            if inverse == "pinv":
-                return pinv(M, tol)
-            if inverse == "min-norm-right":
-                if r != ny:
-                    raise RankConditionError(
-                        f"inverse='min-norm-right' needs rank CB = ny = {ny}, but rank CB = {r}. "
-                        "Use inverse='pinv', which is defined for every rank."
-                    )
-                return pinv(M, tol)
-            raise InvalidParameterError(
-                f"inverse must be one of {_NAMED_INVERSES} or an array of shape ({nu}, {ny}), got {inverse!r}."
-            )
-
-        X = np.array(as_matrix(inverse, "inverse", (nu, ny)))
-        if r != ny:
-            raise RankConditionError(
-                f"a user-supplied inverse is a right inverse, which needs rank CB = ny = {ny}; rank CB = {r}. "
-                "Use inverse='pinv' for a non-full-rank plant."
-            )
-        residual = np.linalg.norm(M @ X - np.eye(ny), 2)
-        scale = max(1.0, np.linalg.norm(M, 2) * np.linalg.norm(X, 2))
-        if residual > 1e-9 * scale:
-            raise RankConditionError(
-                f"inverse is not a right inverse of CB: ||CB X - I|| = {residual:.3g}. "
-                "Pass X with CB @ X = I (e.g. X = W CB^T (CB W CB^T)^-1 for a weight W > 0)."
-            )
-        return X
+        return law_inverse(M, inverse, tol, r)
 
     # ----------------------------------------------------------- the law
     @property

@@ -425,14 +425,14 @@ class Plant:
         """Stack ``z = [x; u(k-1); ...; u(k-d+1)]`` from a state and a history."""
         return np.concatenate([self.check_state(x), self.check_history(u_past).reshape(-1)])
 
-    def diagnose(self, tol: float | None = None):
-        """Ranks, the rank case, the paper's theorem conditions and controllability.
+    def diagnose(self, tol: float | None = None, inverse="pinv"):
+        """Ranks, the rank case, the paper's theorem conditions, controllability and the law's closed loop.
 
         See :func:`perfect_control.core.diagnosis.diagnose`.
         """
         from .diagnosis import diagnose
 
-        return diagnose(self, tol=tol)
+        return diagnose(self, tol=tol, inverse=inverse)
 
 
 def as_plant(value, name: str = "plant") -> Plant:
