@@ -17,6 +17,10 @@ PACKAGE = Path(perfect_control.__file__).resolve().parent
 #: The public API: other code (comparison programs, users' notebooks) relies on these names.
 PUBLIC_NAMES = {
     "Plant",
+    "h_inverse",
+    "sigma_inverse",
+    "least_squares_inverse",
+    "control_zeros",
     "PerfectControl",
     "OneStepQP",
     "MPC",

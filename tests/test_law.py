@@ -112,8 +112,11 @@ def test_right_inverse_refused_for_rank_deficient_or_wrong_matrix(example):
     _, plant, _ = example
     with pytest.raises(RankConditionError, match="rank CB"):
         PerfectControl(plant, inverse="min-norm-right")
-    with pytest.raises(RankConditionError):
-        PerfectControl(plant, inverse=np.linalg.pinv(plant.CB))
+    # a least-squares inverse of the rank-deficient CB is accepted (numpy's pinv is one); a matrix that is not is refused
+    law = PerfectControl(plant, inverse=np.linalg.pinv(plant.CB))
+    assert np.allclose(law.inverse, PerfectControl(plant).inverse, atol=1e-12)
+    with pytest.raises(RankConditionError, match="not a least-squares inverse"):
+        PerfectControl(plant, inverse=np.ones((plant.nu, plant.ny)))
     good = random_plant(rng_for(4), 3, 3, 2)
     with pytest.raises(RankConditionError, match="not a right inverse"):
         PerfectControl(good, inverse=np.ones((3, 2)))

@@ -11,13 +11,16 @@ from .analysis.agreement import AgreementReport, AgreementRow, AgreementToleranc
 from .core.diagnosis import Diagnosis, diagnose
 from .core.examples import PAPER_EXAMPLES, paper_example
 from .core.inverses import (
+    h_inverse,
+    least_squares_inverse,
     least_squares_left_inverse,
     min_norm_right_inverse,
     numerical_rank,
     pinv,
     rank_factorization,
+    sigma_inverse,
 )
-from .core.law import PerfectControl
+from .core.law import PerfectControl, control_zeros
 from .core.plant import Plant
 from .core.simulate import BatchTrajectory, Trajectory, simulate, simulate_batch
 from .errors import (
@@ -95,6 +98,10 @@ __all__ = [
     "pinv",
     "min_norm_right_inverse",
     "least_squares_left_inverse",
+    "h_inverse",
+    "sigma_inverse",
+    "least_squares_inverse",
+    "control_zeros",
     "load_plant",
     "PlantSpec",
     "PlantFileError",

@@ -63,10 +63,17 @@ __all__ = [
     "pinv",
     "min_norm_right_inverse",
     "least_squares_left_inverse",
+    "h_inverse",
+    "sigma_inverse",
+    "least_squares_inverse",
+    "check_inverse",
     "law_inverse",
 ]
 
 _NAMED_INVERSES = ("pinv", "min-norm-right")
+
+#: Relative tolerance of the checks that an array is an inverse of ``M`` (see :func:`check_inverse`).
+INVERSE_RTOL = 1e-9
 
 
 def default_tolerance(sigma: np.ndarray, shape: tuple[int, int]) -> float:
@@ -286,12 +293,228 @@ def least_squares_left_inverse(F, tol: float | None = None) -> np.ndarray:
     return pinv(F, tol)
 
 
+def _norm(M: np.ndarray) -> float:
+    return float(np.linalg.norm(M, 2)) if M.size else 0.0
+
+
+def check_inverse(M: np.ndarray, X: np.ndarray, r: int, tol: float = 0.0, what: str = "X") -> None:
+    """Check that ``X`` is a least-squares inverse of ``M`` of rank ``r`` (a right inverse when ``r`` = rows).
+
+    With ``s = max(1, ||M|| ||X||)`` (spectral norms), ``rtol =``
+    ``INVERSE_RTOL = 1e-9`` and ``tol`` the rank threshold of ``M`` (the
+    singular values it discards), the tests are:
+
+    - ``r = ny`` (full row rank): ``||M X - I|| <= rtol s``;
+    - otherwise ``||M X M - M|| <= (rtol ||M|| + 2 tol) s``,
+      ``||M X - (M X)^T|| <= rtol s + 2 tol ||X||``, and
+      ``|trace(M X) - r| <= 1/2``: ``M X`` is the orthogonal projector onto
+      the range of ``M``, whose trace is its rank, so an ``X`` that inverts
+      singular values the rank rule counts as zero is refused.
+
+    The ``tol`` terms allow for the singular values below the threshold,
+    which a least-squares inverse at rank ``r`` does not invert.
+
+    Raises
+    ------
+    RankConditionError
+        ``X`` fails a test; the message gives the residual.
+    """
+    ny = M.shape[0]
+    s = max(1.0, _norm(M) * _norm(X))
+    MX = M @ X
+    if r == ny:
+        residual = _norm(MX - np.eye(ny))
+        if residual > INVERSE_RTOL * s:
+            raise RankConditionError(
+                f"{what} is not a right inverse of CB: ||CB X - I|| = {residual:.3g} (allowed {INVERSE_RTOL * s:.3g}). "
+                "Pass X with CB @ X = I, e.g. h_inverse(CB, H) or sigma_inverse(CB, beta)."
+            )
+        return
+    fix = "Pass X = M^+ + (I - M^+ M) W, e.g. least_squares_inverse(CB, W), at the rank of CB's rank decision."
+    res_id = _norm(MX @ M - M)
+    if res_id > (INVERSE_RTOL * _norm(M) + 2 * tol) * s:
+        raise RankConditionError(
+            f"{what} is not a least-squares inverse of CB (rank {r} < ny = {ny}): ||CB X CB - CB|| = {res_id:.3g}. "
+            + fix
+        )
+    res_sym = _norm(MX - MX.T)
+    if res_sym > INVERSE_RTOL * s + 2 * tol * _norm(X):
+        raise RankConditionError(
+            f"{what} is not a least-squares inverse of CB (rank {r} < ny = {ny}): CB X is not symmetric, "
+            f"||CB X - (CB X)^T|| = {res_sym:.3g}. " + fix
+        )
+    trace = float(np.trace(MX))
+    if abs(trace - r) > 0.5:
+        raise RankConditionError(
+            f"{what} is a least-squares inverse of CB at rank {round(trace)}, not at the rank {r} decided for CB "
+            "(it inverts singular values the rank rule counts as zero). " + fix
+        )
+
+
+def _full_row_rank_svd(M: np.ndarray, tol: float | None, who: str, fix: str):
+    ny, nu = M.shape
+    r = numerical_rank(M, tol)
+    if r != ny:
+        raise RankConditionError(
+            f"{who} needs a full-row-rank M (rank ny = {ny}, so nu >= ny): M is {ny} x {nu} with rank {r}. " + fix
+        )
+    return np.linalg.svd(M, full_matrices=True)
+
+
+def h_inverse(M, H=None, tol: float | None = None) -> np.ndarray:
+    """The H-inverse ``X = V [S^-1; H] U^T`` of a full-row-rank ``M = U [S 0] V^T``: every right inverse.
+
+    For ``M`` of shape (ny, nu) with ``rank M = ny`` the right inverses
+    (``M X = I``) are exactly
+
+    .. math::  X = M^+ + N W = V \\begin{bmatrix} S^{-1} \\\\ H \\end{bmatrix} U^T
+               = \\beta (M \\beta)^{-1},
+
+    with ``N = V_2`` spanning ``ker M`` (the last ``nu - ny`` columns of ``V``,
+    from the full SVD), ``W = H U^T`` and, for the sigma form
+    (:func:`sigma_inverse`), any ``beta`` (nu x ny) with ``M beta``
+    invertible. ``H`` is the (nu - ny) x ny matrix of degrees of freedom;
+    ``H = 0`` (the default) gives ``M^+``. The choice moves the *control
+    zeros* ``eig((I - B X C) A)`` of the law's loop
+    (:func:`~perfect_control.core.law.control_zeros`); the plant's invariant
+    zeros are control zeros for every right inverse.
+
+    Parameters
+    ----------
+    M:
+        The (ny, nu) matrix, of full row rank (``tol``: its rank threshold,
+        default the rule of :func:`numerical_rank`).
+    H:
+        The (nu - ny, ny) degrees of freedom; ``None`` means zeros.
+    tol:
+        Rank threshold of ``M``.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``X`` of shape (nu, ny), checked: ``M X = I`` (:func:`check_inverse`).
+
+    Raises
+    ------
+    DimensionError
+        ``M`` is not a matrix, or ``H`` is not (nu - ny, ny).
+    RankConditionError
+        ``rank M < ny``, or the result is not a right inverse to rounding.
+    """
+    M = as_matrix(M, "M")
+    ny, nu = M.shape
+    U, s, Vt = _full_row_rank_svd(
+        M, tol, "h_inverse", "Use least_squares_inverse(M, W), defined for every rank."
+    )
+    H = np.zeros((nu - ny, ny)) if H is None else as_matrix(H, "H (nu - ny rows, ny columns)", (nu - ny, ny))
+    X = Vt.T @ np.vstack([(U.T / s[:, None]), H @ U.T])
+    check_inverse(M, X, ny, what="the H-inverse")
+    return X
+
+
+def sigma_inverse(M, beta, tol: float | None = None) -> np.ndarray:
+    """The sigma-inverse ``X = beta (M beta)^-1`` of a full-row-rank ``M``: every right inverse.
+
+    For ``M`` of shape (ny, nu) and any ``beta`` of shape (nu, ny) with
+    ``M beta`` invertible, ``M X = I``; every right inverse arises so
+    (take ``beta = X``). ``beta = M^T`` gives ``M^+``, ``beta = W M^T``
+    (``W > 0``) the ``W^-1``-weighted minimum-norm inverse. See
+    :func:`h_inverse` for the other parametrisations.
+
+    Parameters
+    ----------
+    M:
+        The (ny, nu) matrix, of full row rank.
+    beta:
+        The (nu, ny) matrix with ``M beta`` invertible.
+    tol:
+        Rank threshold of ``M``, and of ``M beta`` (by default
+        ``max(ny, nu) eps ||M|| ||beta||``, the rule for a computed product).
+
+    Returns
+    -------
+    numpy.ndarray
+        ``X`` of shape (nu, ny), checked: ``M X = I`` (:func:`check_inverse`).
+
+    Raises
+    ------
+    DimensionError
+        ``M`` is not a matrix, or ``beta`` is not (nu, ny).
+    RankConditionError
+        ``rank M < ny``, ``M beta`` is singular, or the result is not a right
+        inverse to rounding (``M beta`` too ill-conditioned).
+    """
+    M = as_matrix(M, "M")
+    ny, nu = M.shape
+    beta = as_matrix(beta, "beta (nu rows, ny columns)", (nu, ny))
+    _full_row_rank_svd(M, tol, "sigma_inverse", "Use least_squares_inverse(M, W), defined for every rank.")
+    Mb = M @ beta
+    decision = rank_rule(Mb, _norm(M) * _norm(beta), tol, dims=(ny, nu), name="M beta")
+    if decision.rank != ny:
+        raise RankConditionError(
+            f"sigma_inverse needs M beta invertible, but M beta ({ny} x {ny}) has rank {decision.rank} "
+            f"(singular values {np.array2string(decision.singular_values, precision=3)}, threshold "
+            f"{decision.tolerance:.3g}). Choose beta with no column in ker M, e.g. beta = M^T (which gives M^+)."
+        )
+    X = np.linalg.solve(Mb.T, beta.T).T
+    check_inverse(M, X, ny, what="the sigma-inverse")
+    return X
+
+
+def least_squares_inverse(M, W=None, tol: float | None = None) -> np.ndarray:
+    """A least-squares inverse ``X = M^+ + (I - M^+ M) W`` of any ``M`` (all of them, as ``W`` varies).
+
+    For ``M`` of shape (ny, nu) and any ``W`` of shape (nu, ny), ``X``
+    satisfies ``M X M = M`` and ``M X = M M^+`` (symmetric: the orthogonal
+    projector onto the range of ``M``), so ``X r`` minimises ``||M u - r||``
+    for every ``r`` and the law's error ``(I - M M^+)(f - y_ref)`` is the
+    same for every ``W``. Conversely every ``X`` with ``M X M = M`` and
+    ``M X`` symmetric is of this form. ``W = 0`` (the default) gives
+    ``M^+``, the one of minimum norm. For a full-row-rank ``M`` these are
+    the right inverses (:func:`h_inverse`); for a full-column-rank ``M``,
+    ``I - M^+ M = 0`` and ``M^+`` is the only one.
+
+    Parameters
+    ----------
+    M:
+        Any real (ny, nu) matrix.
+    W:
+        The (nu, ny) degrees of freedom; ``None`` means zeros.
+    tol:
+        Rank threshold of ``M`` (default: the rule of :func:`numerical_rank`).
+
+    Returns
+    -------
+    numpy.ndarray
+        ``X`` of shape (nu, ny), checked: ``M X M = M``, ``M X`` symmetric
+        (:func:`check_inverse`).
+
+    Raises
+    ------
+    DimensionError
+        ``M`` is not a matrix, or ``W`` is not (nu, ny).
+    RankConditionError
+        The result fails its check (``W`` so large that rounding dominates).
+    """
+    M = as_matrix(M, "M")
+    ny, nu = M.shape
+    W = np.zeros((nu, ny)) if W is None else as_matrix(W, "W (nu rows, ny columns)", (nu, ny))
+    s = singular_values(M)
+    threshold = _tolerance(s, M.shape, tol)
+    P = pinv(M, threshold)
+    X = P + W - P @ (M @ W)
+    check_inverse(M, X, int(np.count_nonzero(s > threshold)), threshold, what="the least-squares inverse")
+    return X
+
+
 def law_inverse(M: np.ndarray, inverse, tol: float, r: int) -> np.ndarray:
     """The inverse ``X`` of ``M = C B`` the law uses: ``"pinv"``, ``"min-norm-right"`` or a checked array.
 
     ``tol`` and ``r`` are the threshold and rank of ``M``'s rank decision
-    (:func:`cb_rank`). An array must be a right inverse, ``M X = I``, which
-    needs ``r = ny``.
+    (:func:`cb_rank`). An array must be a least-squares inverse of ``M`` at
+    rank ``r`` (``M X M = M``, ``M X`` symmetric; :func:`least_squares_inverse`),
+    which for ``r = ny`` is a right inverse, ``M X = I`` (:func:`h_inverse`,
+    :func:`sigma_inverse`); it is checked by :func:`check_inverse`.
 
     Raises
     ------
@@ -318,16 +541,5 @@ def law_inverse(M: np.ndarray, inverse, tol: float, r: int) -> np.ndarray:
         )
 
     X = np.array(as_matrix(inverse, "inverse", (nu, ny)))
-    if r != ny:
-        raise RankConditionError(
-            f"a user-supplied inverse is a right inverse, which needs rank CB = ny = {ny}; rank CB = {r}. "
-            "Use inverse='pinv' for a non-full-rank plant."
-        )
-    residual = np.linalg.norm(M @ X - np.eye(ny), 2)
-    scale = max(1.0, np.linalg.norm(M, 2) * np.linalg.norm(X, 2))
-    if residual > 1e-9 * scale:
-        raise RankConditionError(
-            f"inverse is not a right inverse of CB: ||CB X - I|| = {residual:.3g}. "
-            "Pass X with CB @ X = I (e.g. X = W CB^T (CB W CB^T)^-1 for a weight W > 0)."
-        )
+    check_inverse(M, X, r, tol, what="inverse")
     return X

@@ -23,11 +23,12 @@ import numpy as np
 
 from .._validation import restore_read_only
 from ..errors import NonFiniteError
+from ._closed_loop import loop_matrix
 from ._step_inputs import StepInputBuffer
 from .inverses import cb_rank, law_inverse
 from .plant import Plant, as_plant
 
-__all__ = ["PerfectControl"]
+__all__ = ["PerfectControl", "control_zeros"]
 
 _isfinite = math.isfinite
 
@@ -43,8 +44,16 @@ class PerfectControl:
         ``"pinv"`` (default): the Moore–Penrose inverse ``M^+``, valid for
         every rank. ``"min-norm-right"``: ``M^T (M M^T)^{-1}``, only for
         ``rank M = ny`` (it then equals ``M^+``). An array ``X`` of shape
-        (nu, ny): any right inverse, ``M X = I``, for a plant with
-        ``rank M = ny``; it is checked.
+        (nu, ny): any least-squares inverse of ``M`` at its decided rank,
+        ``M X M = M`` with ``M X`` symmetric
+        (:func:`~perfect_control.core.inverses.least_squares_inverse`); for
+        ``rank M = ny`` these are the right inverses, ``M X = I``
+        (:func:`~perfect_control.core.inverses.h_inverse`,
+        :func:`~perfect_control.core.inverses.sigma_inverse`). It is checked
+        (:func:`~perfect_control.core.inverses.check_inverse`). Every such
+        ``X`` gives the same least-squares output error
+        ``(I - M M^+)(f - y_ref)``; the choice moves the closed-loop poles
+        (:func:`control_zeros`).
     tol:
         Rank threshold of ``CB``; by default the package's rule
         ``max(ny, n, nu) eps ||C|| ||B||`` (:func:`~perfect_control.core.inverses.cb_rank`),
@@ -217,3 +226,42 @@ class PerfectControl:
 
     def __repr__(self) -> str:
         return f"PerfectControl({self.plant!r})"
+
+
+def control_zeros(plant: Plant, inverse=None, tol: float | None = None) -> np.ndarray:
+    """The control zeros ``eig((I - B X C) A)``: the poles of the law's loop on ``x(k+d-1)``.
+
+    With ``y_ref = 0`` the law drives ``xi(k) = x(k+d-1)`` by
+    ``xi(k+1) = (I - B X C) A xi(k)``
+    (:mod:`~perfect_control.core._closed_loop`), so the poles of the
+    augmented closed loop (:meth:`PerfectControl.closed_loop_poles`) are
+    these ``n`` values and ``(d-1) nu`` zeros. The inverse ``X`` of
+    ``M = C B`` moves them (:func:`~perfect_control.core.inverses.h_inverse`);
+    the plant's invariant (transmission) zeros ``z != 0`` are control zeros
+    for every right inverse (``M X = I``): a left zero direction ``(w, v)``,
+    ``w^T (A - z I) + v^T C = 0`` and ``w^T B = 0``, gives the left
+    eigenvector ``q = w - C^T v / z`` of ``(I - B X C) A`` (``q^T (I - B X C)
+    = w^T`` because ``C B X = I``, and ``w^T A = z q^T``). A
+    non-minimum-phase plant with ``rank C B = ny`` therefore makes
+    the law unstable for every inverse.
+
+    Parameters
+    ----------
+    plant:
+        The plant.
+    inverse:
+        As for :class:`PerfectControl`: ``None`` or ``"pinv"`` (``M^+``),
+        ``"min-norm-right"`` or a checked array.
+    tol:
+        Rank threshold of ``C B`` (:func:`~perfect_control.core.inverses.cb_rank`).
+
+    Returns
+    -------
+    numpy.ndarray
+        The ``n`` eigenvalues of ``(I - B X C) A``, complex.
+    """
+    plant = as_plant(plant)
+    decision = cb_rank(plant.C, plant.B, tol)
+    X = law_inverse(plant.CB, "pinv" if inverse is None else inverse, decision.tolerance, decision.rank)
+    Phi = loop_matrix(plant.A, plant.B, plant.C, X)
+    return np.linalg.eigvals(Phi).astype(complex) if plant.n else np.zeros(0, dtype=complex)
