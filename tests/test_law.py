@@ -112,7 +112,7 @@ def test_right_inverse_refused_for_rank_deficient_or_wrong_matrix(example):
     _, plant, _ = example
     with pytest.raises(RankConditionError, match="rank CB"):
         PerfectControl(plant, inverse="min-norm-right")
-    # a least-squares inverse of the rank-deficient CB is accepted (numpy's pinv is one); a matrix that is not is refused
+    # a least-squares inverse of the rank-deficient CB is accepted (numpy's pinv is one); a non-inverse is refused
     law = PerfectControl(plant, inverse=np.linalg.pinv(plant.CB))
     assert np.allclose(law.inverse, PerfectControl(plant).inverse, atol=1e-12)
     with pytest.raises(RankConditionError, match="not a least-squares inverse"):
