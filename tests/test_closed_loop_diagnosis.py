@@ -162,6 +162,28 @@ def test_the_diagnosis_uses_the_inverse_it_is_given():
         plant.diagnose(inverse=np.zeros((3, 2)))
 
 
+def test_the_diagnosis_takes_a_least_squares_inverse_of_a_rank_deficient_cb():
+    """X = M^+ + (I - M^+ M) W moves the loop by B (I - M^+ M) W: not at all when ker B = ker CB
+    (rank B = rank CB, the deficiency in B), and generically when rank CB < rank B (here in C)."""
+    from perfect_control import control_zeros, least_squares_inverse
+    from perfect_control.core.random_plants import random_plant, rank_deficient_plant
+
+    rng = np.random.default_rng(12)
+    same = rank_deficient_plant(rng, 4, 3, 3, rank=2)
+    X = least_squares_inverse(same.CB, rng.standard_normal((3, 3)))
+    assert same.diagnose(inverse=X).spectral_radius == pytest.approx(same.diagnose().spectral_radius, rel=1e-10)
+    plant = random_plant(rng, 4, 3, 3, rank_C=2)  # rank CB = 2 < rank B = 3
+    X = least_squares_inverse(plant.CB, rng.standard_normal((3, 3)))
+    diag = plant.diagnose(inverse=X)
+    assert diag.rank_CB == 2
+    rho = np.abs(control_zeros(plant, X)).max()
+    np.testing.assert_allclose(diag.spectral_radius, rho, rtol=1e-10)
+    np.testing.assert_allclose(rho, np.abs(np.linalg.eigvals(phi(plant, X))).max(), rtol=1e-10)
+    assert diag.spectral_radius != pytest.approx(plant.diagnose().spectral_radius)
+    with pytest.raises(RankConditionError, match="not a least-squares inverse"):
+        plant.diagnose(inverse=np.ones((3, 3)))
+
+
 def test_the_cli_says_unstable_with_the_growth_factor(tmp_path, capsys):
     from perfect_control.cli.main import main
 

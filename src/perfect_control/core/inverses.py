@@ -472,7 +472,10 @@ def least_squares_inverse(M, W=None, tol: float | None = None) -> np.ndarray:
     ``M X`` symmetric is of this form. ``W = 0`` (the default) gives
     ``M^+``, the one of minimum norm. For a full-row-rank ``M`` these are
     the right inverses (:func:`h_inverse`); for a full-column-rank ``M``,
-    ``I - M^+ M = 0`` and ``M^+`` is the only one.
+    ``I - M^+ M = 0`` and ``M^+`` is the only one. For ``M = C B`` the
+    law's loop ``(I - B X C) A`` changes with ``W`` by
+    ``B (I - M^+ M) W C A``, which is zero when ``ker B = ker C B`` (``rank
+    C B = rank B``): the choice then moves only the inputs along ``ker B``.
 
     Parameters
     ----------
