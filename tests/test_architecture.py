@@ -21,6 +21,8 @@ PUBLIC_NAMES = {
     "sigma_inverse",
     "least_squares_inverse",
     "control_zeros",
+    "steady_state",
+    "SteadyState",
     "PerfectControl",
     "OneStepQP",
     "MPC",

@@ -23,6 +23,7 @@ from .core.inverses import (
 from .core.law import PerfectControl, control_zeros
 from .core.plant import Plant
 from .core.simulate import BatchTrajectory, Trajectory, simulate, simulate_batch
+from .core.steady_state import SteadyState, steady_state
 from .errors import (
     DimensionError,
     InfeasibleError,
@@ -102,6 +103,8 @@ __all__ = [
     "sigma_inverse",
     "least_squares_inverse",
     "control_zeros",
+    "steady_state",
+    "SteadyState",
     "load_plant",
     "PlantSpec",
     "PlantFileError",

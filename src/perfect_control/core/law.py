@@ -22,11 +22,12 @@ import math
 import numpy as np
 
 from .._validation import restore_read_only
-from ..errors import NonFiniteError
+from ..errors import InvalidParameterError, NonFiniteError
 from ._closed_loop import loop_matrix
 from ._step_inputs import StepInputBuffer
 from .inverses import cb_rank, law_inverse
 from .plant import Plant, as_plant
+from .steady_state import REFERENCES, target_reference_gain
 
 __all__ = ["PerfectControl", "control_zeros"]
 
@@ -54,6 +55,17 @@ class PerfectControl:
         ``X`` gives the same least-squares output error
         ``(I - M M^+)(f - y_ref)``; the choice moves the closed-loop poles
         (:func:`control_zeros`).
+    reference:
+        ``"paper"`` (default): the paper's ``u = X [y_ref(k+d) - f(k)]``.
+        ``"steady-state"``: the target-calculation variant ``u = u_s - X
+        [f(k) - f_s]`` with ``u_s = G1^+ y_ref``, ``G1 = C (I - A)^{-1} B``
+        the static gain (the minimum-norm input of the best constant
+        output) and ``f_s`` the free response at its steady state ``x_s = (I -
+        A)^{-1} B u_s`` with all past inputs ``u_s``; for a constant ``y_ref``
+        and a stable loop it settles at ``y = G1 G1^+ y_ref``, the best any
+        constant input reaches (:mod:`~perfect_control.core.steady_state`).
+        It is the paper's law with the reference gain ``X`` replaced by
+        ``(I - X M) G1^+ + X G1 G1^+``; needs ``I - A`` invertible.
     tol:
         Rank threshold of ``CB``; by default the package's rule
         ``max(ny, n, nu) eps ||C|| ||B||`` (:func:`~perfect_control.core.inverses.cb_rank`),
@@ -74,6 +86,11 @@ class PerfectControl:
         counted in its rank is too small to invert, e.g. ``B`` scaled by
         ``1e-320``), or a product of ``X`` with them overflowed; the message
         names the gain. ``C B`` itself overflowing is refused by the rank rule.
+    InvalidParameterError
+        ``reference`` is neither ``"paper"`` nor ``"steady-state"``.
+    RankConditionError
+        ``reference="steady-state"`` and ``I - A`` is singular (a plant pole
+        at 1): no constant input has a unique steady state.
 
     Notes
     -----
@@ -88,8 +105,13 @@ class PerfectControl:
     from the plant).
     """
 
-    def __init__(self, plant: Plant, inverse="pinv", tol: float | None = None) -> None:
+    def __init__(self, plant: Plant, inverse="pinv", tol: float | None = None, reference: str = "paper") -> None:
         self.plant = plant = as_plant(plant)
+        if reference not in REFERENCES:
+            raise InvalidParameterError(
+                f"reference must be one of {', '.join(map(repr, REFERENCES))}, got {reference!r}."
+            )
+        self.reference = reference
         M = plant.CB
         self.rank_decision = cb_rank(plant.C, plant.B, tol)
         with np.errstate(over="ignore", invalid="ignore"):  # overflow is refused below, by name
@@ -98,7 +120,8 @@ class PerfectControl:
             Phi, H = plant.free_response_matrices
             self.state_gain = -(self.inverse @ Phi)  # multiplies x(k)
             self.history_gain = -(self.inverse @ H)  # multiplies vec(u_past), newest first
-        self.reference_gain = self.inverse  # multiplies y_ref(k+d)
+        # multiplies y_ref(k+d)
+        self.reference_gain = self.inverse if reference == "paper" else target_reference_gain(plant, self.inverse)
         self._check_gains(Phi, H)
         # One matrix for one product per step: u = G @ [x; vec(u_past); y_ref].
         self._gain = np.hstack([self.state_gain, self.history_gain, self.reference_gain])
