@@ -97,12 +97,17 @@ def plot_agreement_distribution(frame, ax=None):
     return fig
 
 
+def _one_per_plant(frame):
+    """The finished cells that say something about the law's loop: the law's own, else one per plant cell."""
+    rows = _ok(frame)
+    law = rows[rows["controller_kind"] == "law"]
+    return law if len(law) else rows.drop_duplicates(["plant", "plant_index", "mismatch", "seed"])
+
+
 def plot_spectral_radius(frame, ax=None):
     """Histogram of the spectral radius of the law's closed loop, one outline per mismatch level."""
     fig, ax = _axes(ax)
-    rows = _ok(frame)
-    law = rows[rows["controller_kind"] == "law"]
-    rows = law if len(law) else rows.drop_duplicates(["plant", "plant_index", "mismatch", "seed"])
+    rows = _one_per_plant(frame)
     if not len(rows):
         _empty(ax, "no finished cells")
         return fig
@@ -183,9 +188,7 @@ def _wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
 def plot_unstable_share(frame, ax=None):
     """The share of plants whose closed loop under the law is unstable, against the model mismatch."""
     fig, ax = _axes(ax)
-    rows = _ok(frame)
-    law = rows[rows["controller_kind"] == "law"]
-    rows = law if len(law) else rows.drop_duplicates(["plant", "plant_index", "mismatch", "seed"])
+    rows = _one_per_plant(frame)
     if not len(rows):
         _empty(ax, "no finished cells")
         return fig
