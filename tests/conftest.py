@@ -39,3 +39,17 @@ def example(request):
 def rng_for(*key: int) -> np.random.Generator:
     """A generator seeded from a tuple, so each parametrised case has its own stream."""
     return np.random.default_rng(list(key))
+
+
+def near_singular_plant():
+    """n = nu = ny = 3, d = 1, CB = U diag(1, 0.5, 1e-4) V' (rank 3, cond 1e4): normal equations lose accuracy."""
+    from perfect_control import Plant
+
+    rng = np.random.default_rng(99)
+    U, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+    V, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+    C = rng.standard_normal((3, 3)) + 2 * np.eye(3)
+    B = np.linalg.solve(C, U @ np.diag([1.0, 0.5, 1e-4]) @ V.T)
+    A = rng.standard_normal((3, 3))
+    A *= 0.8 / np.abs(np.linalg.eigvals(A)).max()
+    return Plant(A, B, C, 1, name="near-singular")

@@ -342,13 +342,17 @@ NEGATIVE = [
     # (options, what the run's JSON metadata must hold); argparse read each of these as an option before
     (["--controller", "qp", "--u-min", "-1e-3"], {"bounds": {"u_min": [-1e-3] * 4}}),
     (["--controller", "qp", "--u-max", "1e-3"], {"bounds": {"u_max": [1e-3] * 4}}),
-    (["--controller", "qp", "--u-min", "-inf", "-1e-3", "-.5", "-2", "--u-max", "1"], {"bounds": {
-        "u_min": [-np.inf, -1e-3, -0.5, -2.0], "u_max": [1.0] * 4}}),
+    (
+        ["--controller", "qp", "--u-min", "-inf", "-1e-3", "-.5", "-2", "--u-max", "1"],
+        {"bounds": {"u_min": [-np.inf, -1e-3, -0.5, -2.0], "u_max": [1.0] * 4}},
+    ),
     (["--x0", "-1e-3", "2"], {"x0": [-1e-3, 2.0]}),
     (["--x0", "-1e-3,-2E+1"], {"x0": [-1e-3, -20.0]}),
     (["--y-ref", "-1", "0", "1"], {"y_ref": [-1.0, 0.0, 1.0]}),
-    (["--controller", "mpc:3", "--du-min", "-1e-2", "--du-max", "1e-2", "--y-min", "-1e3"], {"bounds": {
-        "du_min": [-1e-2] * 4, "du_max": [1e-2] * 4, "y_min": [-1e3] * 3}}),
+    (
+        ["--controller", "mpc:3", "--du-min", "-1e-2", "--du-max", "1e-2", "--y-min", "-1e3"],
+        {"bounds": {"du_min": [-1e-2] * 4, "du_max": [1e-2] * 4, "y_min": [-1e3] * 3}},
+    ),
 ]
 
 
@@ -429,3 +433,24 @@ def test_a_diverging_run_says_at_which_step(tmp_path, capsys):
     assert err.count("\n") == 1 and "RuntimeWarning" not in err, err
     assert "diverged" in err and "non-finite at step 11" in err and "PerfectControl" in err
     assert "_Counted" not in err  # no private class names in messages
+
+
+@needs_qp
+def test_normal_equations_on_an_ill_conditioned_plant_are_expected_to_lose_accuracy(tmp_path):
+    """cond(CB) = 1e4: the bound of M'M u = M'r exceeds the tolerance, which the expectation names."""
+    from conftest import near_singular_plant
+
+    from perfect_control.io.plant_files import PlantSpec, plant_to_toml
+    from perfect_control.solvers import available_solvers
+
+    solver = next((s for s in ("casadi:qpoases", "qpsolvers:clarabel") if s in available_solvers()), None)
+    if solver is None:
+        pytest.skip("no solver that accepts the near-singular normal equations is installed")
+    plant = near_singular_plant()
+    path = tmp_path / "near.toml"
+    path.write_text(plant_to_toml(PlantSpec(plant, np.ones(plant.n), {})))
+    args = ("compare", path, "--controllers", f"law,qp:{solver}", "--formulation", "normal-equations")
+    out = cli(*args, "--steps", 6, "--y-ref", "1,1,1")
+    assert out.returncode == 0, out.stderr
+    assert "formulation loses accuracy: bound" in out.stdout
+    assert "= law, or formulation loses accuracy" in out.stdout

@@ -157,8 +157,14 @@ def test_command_line_examples_of_the_pages_run(page, tmp_path, monkeypatch, cap
     plant, _ = paper_example("C")
     scipy_io.savemat(
         tmp_path / "plant.mat",
-        {"A": plant.A, "B": plant.B, "C": plant.C, "D": np.zeros((plant.ny, plant.nu)), "Ts": 1.0,
-         "InputDelay": float(plant.delay - 1)},
+        {
+            "A": plant.A,
+            "B": plant.B,
+            "C": plant.C,
+            "D": np.zeros((plant.ny, plant.nu)),
+            "Ts": 1.0,
+            "InputDelay": float(plant.delay - 1),
+        },
     )
     # a TOML block that names its file in its first line ("# wood-berry.toml") is that file
     for block in _blocks(page, "toml"):

@@ -95,8 +95,13 @@ def test_measurement_noise_is_seeded_and_has_the_given_size():
     plant = _plant()
     obs = KalmanObserver(plant)
     run = lambda seed: simulate(  # noqa: E731
-        plant, OutputFeedback(MPC(obs.augmented, 5), obs), np.zeros(3), 400, y_ref=R_TARGET,
-        measurement_noise=0.05, seed=seed,
+        plant,
+        OutputFeedback(MPC(obs.augmented, 5), obs),
+        np.zeros(3),
+        400,
+        y_ref=R_TARGET,
+        measurement_noise=0.05,
+        seed=seed,
     )
     obs.reset()
     a = run(7)

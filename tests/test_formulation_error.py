@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import near_singular_plant
 
 from perfect_control import OneStepQP, PerfectControl, Plant, compare_at_states, paper_example
 from perfect_control.analysis.verdicts import AGREES, FORMULATION_LOSES_ACCURACY, AgreementTolerance
@@ -18,18 +19,6 @@ from perfect_control.solvers import available_solvers
 
 #: A solver that accepts the near-singular normal equations here (OSQP and DAQP refuse them, by name).
 NE_SOLVERS = [s for s in ("casadi:qpoases", "qpsolvers:clarabel") if s in available_solvers()]
-
-
-def near_singular_plant() -> Plant:
-    """n = nu = ny = 3, d = 1, CB = U diag(1, 0.5, 1e-4) V' (rank 3, cond 1e4)."""
-    rng = np.random.default_rng(99)
-    U, _ = np.linalg.qr(rng.standard_normal((3, 3)))
-    V, _ = np.linalg.qr(rng.standard_normal((3, 3)))
-    C = rng.standard_normal((3, 3)) + 2 * np.eye(3)
-    B = np.linalg.solve(C, U @ np.diag([1.0, 0.5, 1e-4]) @ V.T)
-    A = rng.standard_normal((3, 3))
-    A *= 0.8 / np.abs(np.linalg.eigvals(A)).max()
-    return Plant(A, B, C, 1, name="near-singular")
 
 
 def _states(plant: Plant, count: int = 6):
@@ -100,3 +89,15 @@ def test_osqp_refuses_the_near_singular_normal_equations_by_name():
     x, _, y_ref = _states(plant)[0]
     with pytest.raises(SolverError, match="osqp"):
         OneStepQP(plant, "normal-equations", "osqp").control(x, None, y_ref)
+
+
+def test_a_disagreement_within_the_formulations_bound_is_the_formulations_and_beyond_it_stays_one():
+    tol = AgreementTolerance(u_atol=1e-7, reason="the exact formulations' tolerance")
+    within, beyond = (
+        tol.formulation_verdict("disagrees", 1e-3, 1.0, 1e-5),
+        tol.formulation_verdict("disagrees", 1e-3, 1.0, 1e-2),
+    )
+    assert within == (FORMULATION_LOSES_ACCURACY, "formulation loses accuracy: bound 0.001 > tolerance 1e-07")
+    assert beyond == ("disagrees", within[1])  # the bound does not explain it: still a disagreement
+    assert tol.formulation_verdict("disagrees", 1e-3, 1.0)[0] == "disagrees"  # NaN max_du refuses
+    assert tol.formulation_verdict("disagrees", 1e-9, 1.0, 1e-5) == ("disagrees", "")  # bound within tolerance

@@ -244,9 +244,7 @@ def test_the_law_on_hard_plants_is_within_its_bound_of_an_svd_reference(case):
         cond = s[0] / s[rank - 1]
         f_scale = np.linalg.norm(plant.C, 2) * (
             np.linalg.norm(np.linalg.matrix_power(plant.A, plant.delay), 2) * np.linalg.norm(x)
-            + sum(
-                np.linalg.norm(np.linalg.matrix_power(plant.A, p) @ plant.B, 2) for p in range(1, plant.delay)
-            )
+            + sum(np.linalg.norm(np.linalg.matrix_power(plant.A, p) @ plant.B, 2) for p in range(1, plant.delay))
             * np.abs(u_past).max(initial=0.0)
         )
         data = cond * np.linalg.norm(u_ref) + (f_scale + np.linalg.norm(y_ref)) / s[rank - 1]

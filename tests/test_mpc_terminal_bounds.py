@@ -72,8 +72,14 @@ def test_terminal_bounds_tighten_the_stage_bounds_at_the_last_step(formulation):
     t_min, t_max = np.array([-np.inf, -0.45]), np.array([0.3, 2.0])
     u_ref, _ = cvxpy_plan(t_min=t_min, t_max=t_max, y_max=y_max)
     mpc = MPC(
-        PLANT, N, **SETTINGS, y_max=y_max, terminal_y_min=t_min, terminal_y_max=t_max,
-        output_constraints="hard", formulation=formulation,
+        PLANT,
+        N,
+        **SETTINGS,
+        y_max=y_max,
+        terminal_y_min=t_min,
+        terminal_y_max=t_max,
+        output_constraints="hard",
+        formulation=formulation,
     )
     np.testing.assert_allclose(mpc.plan(X0, U_PAST, R_REF).u, u_ref, atol=TOL["oracle"])
 

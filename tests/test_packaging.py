@@ -49,6 +49,12 @@ def test_the_licence_file_is_mit():
 
 def test_the_sdist_manifest_carries_what_the_tests_need():
     manifest = (ROOT / "MANIFEST.in").read_text(encoding="utf-8")
-    for line in ("recursive-include tests *.py", "recursive-include benchmarks", "recursive-include comparisons",
-                 "recursive-include docs", "CHANGELOG.md", "LICENSE"):
+    for line in (
+        "recursive-include tests *.py",
+        "recursive-include benchmarks",
+        "recursive-include comparisons",
+        "recursive-include docs",
+        "CHANGELOG.md",
+        "LICENSE",
+    ):
         assert line in manifest, line

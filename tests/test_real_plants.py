@@ -312,8 +312,9 @@ def test_mat_file_in_matlabs_layout_loads_and_simulates(tmp_path):
     want = np.stack([shifted(ys[0], 0), shifted(ys[1], 2)], axis=2)
     assert rel_error(step_responses(spec.plant, steps), want) < STEP_RTOL
     # continuous time (Ts = 0) with the sample time to discretise with
-    sio.savemat(path, {"A": Ac, "B": Bc, "C": Cc, "D": np.zeros((2, 2)), "Ts": 0.0, "InputDelay": [[0.25], [1.0]],
-                       "dt": 0.5})
+    sio.savemat(
+        path, {"A": Ac, "B": Bc, "C": Cc, "D": np.zeros((2, 2)), "Ts": 0.0, "InputDelay": [[0.25], [1.0]], "dt": 0.5}
+    )
     times = np.arange(31) * 0.5
     want = np.stack([continuous_step(Ac, Bc[:, j], Cc, tau, times, 0.25) for j, tau in enumerate((0.25, 1.0))], axis=2)
     assert rel_error(step_responses(load_plant(path).plant, 30), want) < STEP_RTOL
@@ -368,8 +369,9 @@ def test_cli_simulates_a_transfer_function_plant_file_end_to_end(tmp_path):
     plant_file = tmp_path / "my_tf.toml"
     plant_file.write_text(TF_TOML)
     out = tmp_path / "run.csv"
-    code = main(["simulate", str(plant_file), "--controller", "law", "--steps", "20", "--y-ref", "1", "0",
-                 "--out", str(out)])
+    code = main(
+        ["simulate", str(plant_file), "--controller", "law", "--steps", "20", "--y-ref", "1", "0", "--out", str(out)]
+    )
     assert code == 0
     traj, _ = read_trajectory(out, delay=2)
     assert traj.dt == 1.0 and traj.steps == 20

@@ -43,8 +43,19 @@ pytest.importorskip("pyarrow")
 def small(count: int = 4, *, controllers=None, scenarios=None, seeds=(0,), steps: int = 8) -> dict:
     return {
         "study": {"name": "small", "steps": steps, "seeds": list(seeds)},
-        "plants": [{"kind": "random", "family": "rank_deficient", "count": count, "seed": 7, "n": [2, 3],
-                    "nu": [2, 3], "ny": [2, 3], "delay": [1, 2], "spectral_radius": [0.5, 1.1]}],
+        "plants": [
+            {
+                "kind": "random",
+                "family": "rank_deficient",
+                "count": count,
+                "seed": 7,
+                "n": [2, 3],
+                "nu": [2, 3],
+                "ny": [2, 3],
+                "delay": [1, 2],
+                "spectral_radius": [0.5, 1.1],
+            }
+        ],
         "controllers": controllers or [{"kind": "law"}, {"kind": "qp", "solver": "osqp"}],
         "scenarios": scenarios or [{"name": "mm", "mismatch": [0.0, 0.05]}],
     }
@@ -78,14 +89,18 @@ def _toml(path: Path, data: dict) -> Path:
 
 # ------------------------------------------------------------------ definitions
 def test_a_study_expands_its_sweeps_and_families_into_cells_with_stable_distinct_ids():
-    study = Study.from_dict(small(5, controllers=[{"kind": "law"}, {"kind": "mpc", "horizon": [2, 4], "R": 1e-3}],
-                                  seeds=(0, 1)))
+    study = Study.from_dict(
+        small(5, controllers=[{"kind": "law"}, {"kind": "mpc", "horizon": [2, 4], "R": 1e-3}], seeds=(0, 1))
+    )
     cells = study.cells()
     assert len(cells) == len(study) == 5 * 3 * 2 * 2
     assert len({c.id for c in cells}) == len(cells)
-    assert [c.id for c in Study.from_dict(small(5, controllers=[{"kind": "law"}, {"kind": "mpc", "horizon": [2, 4],
-                                                                 "R": 1e-3}], seeds=(0, 1))).cells()] == [
-        c.id for c in cells]
+    assert [
+        c.id
+        for c in Study.from_dict(
+            small(5, controllers=[{"kind": "law"}, {"kind": "mpc", "horizon": [2, 4], "R": 1e-3}], seeds=(0, 1))
+        ).cells()
+    ] == [c.id for c in cells]
     # plant-major: the cells of one plant follow each other
     keys = [c.plant_key for c in cells]
     assert keys == sorted(keys, key=keys.index)
@@ -208,8 +223,7 @@ def test_a_part_is_whole_or_absent_and_reading_counts_each_cell_once(tmp_path, m
     frame = read_results(tmp_path)
     assert len(frame) == len(rows) and frame["cell_id"].is_unique
     only_parquet = pd.DataFrame(rows).astype({"cache_hit": bool})
-    pd.testing.assert_frame_equal(
-        _cell_rows(frame), _cell_rows(only_parquet[list(store.COLUMNS)]), check_dtype=False)
+    pd.testing.assert_frame_equal(_cell_rows(frame), _cell_rows(only_parquet[list(store.COLUMNS)]), check_dtype=False)
 
 
 # ------------------------------------------------------------------ engines and resume
@@ -281,8 +295,13 @@ def test_local_processes_and_dask_give_the_serial_rows(tmp_path):
 
 def _spawn_driver(args: list[str], log: Path) -> subprocess.Popen:
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    return subprocess.Popen([sys.executable, "-m", "perfect_control", *args], stdout=log.open("w"),
-                            stderr=subprocess.STDOUT, start_new_session=True, env=env)
+    return subprocess.Popen(
+        [sys.executable, "-m", "perfect_control", *args],
+        stdout=log.open("w"),
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+        env=env,
+    )
 
 
 def _wait_for_parts(out: Path, proc: subprocess.Popen, at_least: int, timeout: float = 120.0) -> int:
@@ -339,13 +358,17 @@ def test_a_worker_killed_half_way_is_replaced_and_each_cell_runs_once(tmp_path):
     data = small(40)  # 160 cells
     path = _toml(tmp_path / "study.toml", data)
     out = tmp_path / "results"
-    proc = _spawn_driver(["study", "run", str(path), "--out", str(out), "--workers", "2", "--batch-size", "2"],
-                         tmp_path / "log")
+    proc = _spawn_driver(
+        ["study", "run", str(path), "--out", str(out), "--workers", "2", "--batch-size", "2"], tmp_path / "log"
+    )
     try:
         assert _wait_for_parts(out, proc, 4) >= 4
-        workers = [c for c in _children(proc.pid)
-                   if "spawn_main" in Path(f"/proc/{c}/cmdline").read_text(errors="replace")
-                   and "resource_tracker" not in Path(f"/proc/{c}/cmdline").read_text(errors="replace")]
+        workers = [
+            c
+            for c in _children(proc.pid)
+            if "spawn_main" in Path(f"/proc/{c}/cmdline").read_text(errors="replace")
+            and "resource_tracker" not in Path(f"/proc/{c}/cmdline").read_text(errors="replace")
+        ]
         assert workers, "no worker process found"
         os.kill(workers[0], signal.SIGKILL)
         code = proc.wait(timeout=300)
@@ -372,8 +395,14 @@ def test_the_summary_checks_can_fail():
 
 
 def test_the_command_line_runs_summarizes_and_plots(tmp_path, capsys):
-    data = small(3, controllers=[{"kind": "law"}, {"kind": "qp", "solver": "osqp"},
-                                 {"kind": "mpc", "horizon": [1, 3], "R": 1e-4, "R_delta": 0.0}])
+    data = small(
+        3,
+        controllers=[
+            {"kind": "law"},
+            {"kind": "qp", "solver": "osqp"},
+            {"kind": "mpc", "horizon": [1, 3], "R": 1e-4, "R_delta": 0.0},
+        ],
+    )
     data["tolerances"] = {"agree_share": 1.0, "du_rtol": 1e-9}
     path = _toml(tmp_path / "s.toml", data)
     out = tmp_path / "res"
@@ -417,8 +446,12 @@ def test_bad_input_at_the_command_line_is_one_line_and_exit_code_2(argv, tmp_pat
 def test_a_thousand_cells_on_three_engines_with_a_dask_worker_killed(tmp_path):
     """Opt-in (-m slow): the throughput script on the first 1,000 cells of the 10,080-cell study."""
     script = Path(__file__).resolve().parent.parent / "benchmarks" / "study_throughput.py"
-    done = subprocess.run([sys.executable, str(script), "--limit", "1000", "--out", str(tmp_path),
-                           "--kill-dask-worker"], capture_output=True, text=True, timeout=1800)
+    done = subprocess.run(
+        [sys.executable, str(script), "--limit", "1000", "--out", str(tmp_path), "--kill-dask-worker"],
+        capture_output=True,
+        text=True,
+        timeout=1800,
+    )
     assert done.returncode == 0, done.stderr
     assert done.stderr.count("rows identical to the serial run") == 2
     assert "| Dask LocalCluster, 2 workers |" in done.stdout

@@ -130,7 +130,6 @@ def raising_backend(name):
     return make
 
 
-
 NAN_FOUR = [0.1, np.nan, 0.1, 0.1]
 
 #: (id, callable, bad input, expected class, words of the message)

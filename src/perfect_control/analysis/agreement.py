@@ -186,7 +186,7 @@ def _row(
         message = f"{type(probe.error).__name__}: {probe.error}"
     else:
         verdict = tolerance.verdict(max_du, max_du_range, cost_difference, u_scale, max_r**2)
-        verdict, note = tolerance.formulation_verdict(verdict, bound, u_scale)
+        verdict, note = tolerance.formulation_verdict(verdict, bound, u_scale, max_du)
         message = ""
     times = np.array(probe.times)
     return AgreementRow(

@@ -7,7 +7,8 @@
   A controller whose formulation's own error bound exceeds the tolerance
   (a one-step QP in the normal equations on an ill-conditioned ``CB``) is
   never said to agree: its row is ``"formulation loses accuracy"`` instead of
-  ``"agrees"`` or ``"not minimum-norm"``, whatever was measured
+  ``"agrees"`` or ``"not minimum-norm"``, whatever was measured, and instead of
+  ``"disagrees"`` when the measured difference is within that bound
   (:meth:`AgreementTolerance.formulation_verdict`).
 - :class:`Expectation` says which verdicts a comparison accepts of one
   controller, and why; :meth:`Expectation.judge` gives pass / rejected / fail.
@@ -129,21 +130,25 @@ class AgreementTolerance:
             return NOT_MINIMUM_NORM
         return DISAGREES
 
-    def formulation_verdict(self, verdict: str, bound: float | None, u_scale: float) -> tuple[str, str]:
+    def formulation_verdict(
+        self, verdict: str, bound: float | None, u_scale: float, max_du: float = float("nan")
+    ) -> tuple[str, str]:
         """The verdict once the formulation's own error bound is known, and the note that says why.
 
         ``bound`` is the largest ``formulation_error_bound`` of the compared
         answers (``None``: the controller reports none). When it exceeds the
         ``du`` threshold (or is NaN), an answer cannot be certified as the
         law's however close it was measured: ``"agrees"`` and ``"not
-        minimum-norm"`` become ``"formulation loses accuracy"``; a
-        ``"disagrees"`` stays, with the same note.
+        minimum-norm"`` become ``"formulation loses accuracy"``. A
+        ``"disagrees"`` becomes it too when the measured ``max_du`` is within
+        the bound (the formulation explains the difference); beyond the bound,
+        or with a NaN ``max_du``, it stays ``"disagrees"``, with the same note.
         """
         threshold = self.u_threshold(u_scale)
         if bound is None or bound <= threshold:
             return verdict, ""
         note = f"formulation loses accuracy: bound {bound:.2g} > tolerance {threshold:.2g}"
-        if verdict in (AGREES, NOT_MINIMUM_NORM):
+        if verdict in (AGREES, NOT_MINIMUM_NORM) or (verdict == DISAGREES and max_du <= bound):
             return FORMULATION_LOSES_ACCURACY, note
         return verdict, note
 

@@ -286,13 +286,21 @@ def describe_reference(y_ref) -> str:
 
 def expectation(spec: ControllerSpec, args, bounded: bool):
     """What the comparison expects of a controller, as an ``agreement.Expectation``."""
-    from ..analysis.verdicts import AGREES, DISAGREES, NOT_MINIMUM_NORM, Expectation
+    from ..analysis.verdicts import AGREES, DISAGREES, FORMULATION_LOSES_ACCURACY, NOT_MINIMUM_NORM, Expectation
 
     answered = frozenset({AGREES, NOT_MINIMUM_NORM, DISAGREES})
     if spec.kind == "mpc":
         return Expectation("differs (MPC)", answered, reason="MPC trades output error for input energy")
-    if spec.kind == "qp" and not bounded and args.formulation in ("min-norm", "normal-equations"):
+    if spec.kind == "qp" and not bounded and args.formulation == "min-norm":
         return Expectation("= law", frozenset({AGREES}), reason="the exact minimum-norm QP is the law")
+    if spec.kind == "qp" and not bounded and args.formulation == "normal-equations":
+        return Expectation(
+            "= law, or formulation loses accuracy",
+            frozenset({AGREES, FORMULATION_LOSES_ACCURACY}),
+            rejected_ok=True,
+            reason="M'M u = M'r is the law in exact arithmetic, but its error bound grows with cond(CB)^2 "
+            "and some solvers refuse its dependent rows",
+        )
     if spec.kind == "qp" and not bounded and args.formulation == "least-squares":
         return Expectation(
             "same cost", frozenset({AGREES, NOT_MINIMUM_NORM}), reason="a minimiser, not the minimum-norm one"
