@@ -771,3 +771,16 @@ def test_an_lsqr_answer_is_labelled_as_such(monkeypatch, capfd):
     assert record.status.startswith("solved by SciPy LSQR (qpsolvers bypasses clarabel for unconstrained QPs)")
     out, err = capfd.readouterr()
     assert out == "" and err == ""
+
+
+def test_osqp_records_keep_its_status_codes_as_plain_ints_on_every_path():
+    """OSQP 1.x reports ``status_val`` as an IntEnum on one path and an int on the other; records hold ints."""
+    from perfect_control import MPC, OneStepQP, paper_example
+
+    plant, x0 = paper_example("C")
+    runs = [OneStepQP(plant), OneStepQP(plant, u_min=-0.01, u_max=0.01), MPC(plant, horizon=5)]
+    for controller in runs:
+        controller.control(x0)
+        records = getattr(controller, "last_records", None) or [controller.last_record]
+        for record in records:
+            assert {type(v) for v in record.raw.values()} == {int}, record.raw

@@ -348,7 +348,7 @@ class OSQPSolver(QPSolver):
                     violation,
                     stationarity,
                     elapsed + (time.perf_counter() - t0),
-                    {"status_val": _SOLVED, "status_polish": polish},
+                    {"status_val": int(_SOLVED), "status_polish": int(polish)},
                     estimate,
                     "",
                 )
@@ -466,7 +466,7 @@ class OSQPSolver(QPSolver):
             x, y, status, iterations, assessment = self._recover(x, y, status, iterations, assessment)
             objective = None
         elapsed += time.perf_counter() - t0
-        raw = {"status_val": status_val, "status_polish": polish}
+        raw = {"status_val": int(status_val), "status_polish": int(polish)}  # plain ints, as OSQP documents them
         return _Pass(
             x, y, status, solved, status_val in _PRIMAL_INFEASIBLE, iterations, objective, assessment, elapsed, raw
         )
