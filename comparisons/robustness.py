@@ -393,18 +393,40 @@ def _gain_checks(case: Case, res: Result, noise: str) -> list[Check]:
     estimate, se, kind = mc
     if kind == "iid":
         F = p.C @ np.linalg.matrix_power(p.A, p.delay)
-        name = f"||C A^{p.delay}||_F^2" if noise == "state" else f"||C A^{p.delay} C^+||_F^2"
+        power = "A" if p.delay == 1 else f"A^{p.delay}"
+        name = f"||C {power}||_F^2" if noise == "state" else f"||C {power} C^+||_F^2"
         if noise == "output":
             F = F @ np.linalg.pinv(p.C)
         closed = float(np.linalg.norm(F) ** 2)
         rel = abs(lyap - closed) / closed
-        out.append(Check(subject, f"{noise} noise gain (Lyapunov) = {name}", f"{closed:.6g} (rel {LYAPUNOV_RTOL:g})",
-                         f"{lyap:.6g} (rel {rel:.1e})", rel <= LYAPUNOV_RTOL))
-        out.append(Check(subject, f"{noise} noise gain (Monte Carlo, i.i.d. samples) = {name}",
-                         f"{closed:.5g} +- {Z_TOL * se:.2g}", f"{estimate:.5g}", abs(estimate - closed) <= Z_TOL * se))
+        out.append(
+            Check(
+                subject,
+                f"{noise} noise gain (Lyapunov) = {name}",
+                f"{closed:.6g} (rel {LYAPUNOV_RTOL:g})",
+                f"{lyap:.6g} (rel {rel:.1e})",
+                rel <= LYAPUNOV_RTOL,
+            )
+        )
+        out.append(
+            Check(
+                subject,
+                f"{noise} noise gain (Monte Carlo, i.i.d. samples) = {name}",
+                f"{closed:.5g} +- {Z_TOL * se:.2g}",
+                f"{estimate:.5g}",
+                abs(estimate - closed) <= Z_TOL * se,
+            )
+        )
     else:
-        out.append(Check(subject, f"{noise} noise gain (Monte Carlo, run means) = Lyapunov",
-                         f"{lyap:.5g} +- {Z_TOL * se:.2g}", f"{estimate:.5g}", abs(estimate - lyap) <= Z_TOL * se))
+        out.append(
+            Check(
+                subject,
+                f"{noise} noise gain (Monte Carlo, run means) = Lyapunov",
+                f"{lyap:.5g} +- {Z_TOL * se:.2g}",
+                f"{estimate:.5g}",
+                abs(estimate - lyap) <= Z_TOL * se,
+            )
+        )
     return out
 
 
@@ -414,15 +436,36 @@ def checks_for(case: Case, res: Result, spreads: tuple[float, ...], samples: int
         return out
     subject = f"{case.label} / {res.controller}"
     if res.closed_form:
-        out.append(Check(subject, "scalar mismatch: poles = roots of lambda^d = -delta mu^d, and zeros",
-                         f"<= {POLE_TOL:g}", f"max error {res.pole_error:.1e}", res.pole_error <= POLE_TOL))
-        out.append(Check(subject, "scalar mismatch: unstable iff |delta| > rho(A)^-d, every sample", "0 disagree",
-                         f"{res.verdict_mismatches} disagree", res.verdict_mismatches == 0))
+        out.append(
+            Check(
+                subject,
+                "scalar mismatch: poles = roots of lambda^d = -delta mu^d, and zeros",
+                f"<= {POLE_TOL:g}",
+                f"max error {res.pole_error:.1e}",
+                res.pole_error <= POLE_TOL,
+            )
+        )
+        out.append(
+            Check(
+                subject,
+                "scalar mismatch: unstable iff |delta| > rho(A)^-d, every sample",
+                "0 disagree",
+                f"{res.verdict_mismatches} disagree",
+                res.verdict_mismatches == 0,
+            )
+        )
         out += [_share_check(case, res, s, samples) for s in spreads]
     out += _gain_checks(case, res, "state") + _gain_checks(case, res, "output")
     if case.plant.name == "quadruple-tank-nmp" and res.controller == "law M^+":
-        out.append(Check(subject, "nominal loop unstable: its pole is the transmission zero 1.0673", "1.0673",
-                         f"{res.rho_nominal:.5g}", abs(res.rho_nominal - 1.0673) <= 5e-5))
+        out.append(
+            Check(
+                subject,
+                "nominal loop unstable: its pole is the transmission zero 1.0673",
+                "1.0673",
+                f"{res.rho_nominal:.5g}",
+                abs(res.rho_nominal - 1.0673) <= 5e-5,
+            )
+        )
     return out
 
 
@@ -460,8 +503,16 @@ def scalar_table(results: list[Result], spreads_of: dict[str, tuple]) -> tuple[l
             continue
         spreads = spreads_of[r.case]
         shares = ", ".join(f"s={s:.3g}: {r.scalar_unstable[s]:.0%}" for s in spreads)
-        rows.append([r.case, r.controller, _g(spreads_of[r.case + " thr"], 4), shares,
-                     "yes (B X C = I)" if r.closed_form else "no", _g(r.pole_error, 2) if r.closed_form else "-"])
+        rows.append(
+            [
+                r.case,
+                r.controller,
+                _g(spreads_of[r.case + " thr"], 4),
+                shares,
+                "yes (B X C = I)" if r.closed_form else "no",
+                _g(r.pole_error, 2) if r.closed_form else "-",
+            ]
+        )
     return heads, rows
 
 
@@ -483,8 +534,13 @@ def plot(cases_: list[Case], results: list[Result], budget: Budget, spreads_of: 
         if case.plant.n and any(r.closed_form for r in results if r.case == case.label):
             grid = np.linspace(-s, s, 401)
             rho_A = float(np.abs(np.linalg.eigvals(case.plant.A)).max())
-            bottom.semilogy(grid, np.maximum(np.abs(grid) ** (1 / case.plant.delay) * rho_A, 1e-12), "k-", lw=0.8,
-                            label="|delta|^(1/d) rho(A)")
+            bottom.semilogy(
+                grid,
+                np.maximum(np.abs(grid) ** (1 / case.plant.delay) * rho_A, 1e-12),
+                "k-",
+                lw=0.8,
+                label="|delta|^(1/d) rho(A)",
+            )
             bottom.legend(fontsize="x-small")
         bottom.axhline(1.0, color="r", lw=0.6)
         top.set_xscale("log")
@@ -507,7 +563,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="comparison-output", help="output folder (default: comparison-output/)")
     p.add_argument("--quick", action="store_true", help="fewer samples and levels (for the tests)")
     p.add_argument("--samples", type=int, help="perturbed plants per mismatch level (default 200, quick 30)")
-    p.add_argument("--plant", metavar="FILE", help="run on this plant file alone (.toml/.json/.mat/.npz or a built-in name)")
+    p.add_argument(
+        "--plant", metavar="FILE", help="run on this plant file alone (.toml/.json/.mat/.npz or a built-in name)"
+    )
     return p
 
 
@@ -545,9 +603,13 @@ def main(argv: list[str] | None = None) -> int:
     t1 = elementwise_table(results, budget)
     t2 = scalar_table(results, spreads_of)
     t3 = check_table(checks, subject="plant / controller")
-    print(f"{budget.samples} perturbed plants per level, seed {SEED}; noise: {budget.noise_runs} runs x "
-          f"{budget.noise_steps} steps; {elapsed:.1f} s\n")
-    print("Elementwise mismatch A o (1 + eps E), B o (1 + eps E); noise gain x: state noise, y: output noise (x = C^+ y)")
+    print(
+        f"{budget.samples} perturbed plants per level, seed {SEED}; noise: {budget.noise_runs} runs x "
+        f"{budget.noise_steps} steps; {elapsed:.1f} s\n"
+    )
+    print(
+        "Elementwise mismatch A o (1 + eps E), B o (1 + eps E); noise gain x: state noise, y: output noise (x = C^+ y)"
+    )
     print(format_table(*t1))
     print("\nScalar mismatch B' = (1 + delta) B")
     print(format_table(*t2))
@@ -566,13 +628,31 @@ def main(argv: list[str] | None = None) -> int:
             + [r.unstable.get(e, np.nan) for e in budget.eps_levels]
             + [r.offset.get(e, np.nan) for e in budget.eps_levels]
             + [r.rms.get(e, np.nan) for e in budget.eps_levels]
-            + [r.gain_mismatch, " ".join(f"{s:.6g}" for s in spreads),
-               " ".join(f"{r.scalar_unstable.get(s, np.nan):.6g}" for s in spreads), r.closed_form, r.pole_error]
+            + [
+                r.gain_mismatch,
+                " ".join(f"{s:.6g}" for s in spreads),
+                " ".join(f"{r.scalar_unstable.get(s, np.nan):.6g}" for s in spreads),
+                r.closed_form,
+                r.pole_error,
+            ]
         )
     write_csv(out / "robustness.csv", csv_heads, rows)
-    md = ["# Robustness: model mismatch and measurement noise", "", "## Elementwise mismatch", "",
-          markdown_table(*t1), "", "## Scalar mismatch", "", markdown_table(*t2), "", "## Checks", "",
-          markdown_table(*t3), ""]
+    md = [
+        "# Robustness: model mismatch and measurement noise",
+        "",
+        "## Elementwise mismatch",
+        "",
+        markdown_table(*t1),
+        "",
+        "## Scalar mismatch",
+        "",
+        markdown_table(*t2),
+        "",
+        "## Checks",
+        "",
+        markdown_table(*t3),
+        "",
+    ]
     with atomic_write(out / "robustness.md") as fh:
         fh.write("\n".join(md))
     save_figure(plot(case_list, results, budget, spreads_of), out / "robustness.png")

@@ -38,6 +38,7 @@ def plant_file(tmp_path_factory) -> Path:
         ("mpc_horizon", ["--steps", "6", "--horizons", "1,3"]),
         ("input_constraints", ["--steps", "6"]),
         ("qp_vs_analytic", ["--solvers", "osqp", "--quick"]),
+        ("robustness", ["--quick"]),
     ],
 )
 def test_each_comparison_runs_on_a_plant_file(name, options, plant_file, tmp_path, capsys):
@@ -49,7 +50,7 @@ def test_each_comparison_runs_on_a_plant_file(name, options, plant_file, tmp_pat
     assert any(tmp_path.glob("*.csv"))
 
 
-@pytest.mark.parametrize("name", ["mpc_horizon", "input_constraints", "qp_vs_analytic"])
+@pytest.mark.parametrize("name", ["mpc_horizon", "input_constraints", "qp_vs_analytic", "robustness"])
 def test_a_bad_plant_file_is_bad_input(name, tmp_path, capsys):
     bad = tmp_path / "bad.toml"
     bad.write_text("A = [[1.0]]\n")
@@ -67,3 +68,23 @@ def test_mpc_horizon_cost_counts_from_d():
     law = study.row("law")
     assert law.output_cost <= 1e-20
     assert law.cost == pytest.approx(0.1 * law.energy, rel=1e-12)
+
+
+def test_robustness_quick_run_checks_its_closed_forms(tmp_path, capsys):
+    """The quick study passes its checks, and they include each closed form on each kind of plant."""
+    code = _program("robustness").main(["--quick", "--out", str(tmp_path)])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    for row in (
+        "paper-a / law M^+ ",  # d = 1: the issue's ||C A||_F^2
+        "state noise gain (Monte Carlo, i.i.d. samples) = ||C A||_F^2",
+        "paper-c / law LS inverse",
+        "scalar mismatch: poles = roots of lambda^d = -delta mu^d",
+        "wide n=ny=2<nu=3 / law H-inverse",
+        "wide n=ny=2<nu=3 / law sigma-inverse",
+        "output noise gain (Monte Carlo, i.i.d. samples) = ||C A^3 C^+||_F^2",
+        "noise gain (Monte Carlo, run means) = Lyapunov",
+        "quadruple tank (NMP) / law M^+",
+    ):
+        assert row in out, row
+    assert {p.name for p in tmp_path.iterdir()} >= {"robustness.csv", "robustness.md", "robustness.png"}

@@ -38,10 +38,11 @@ Measurement noise
     ``"state"``: the controller is handed ``x(k) + v(k)`` with ``v`` white,
     ``E v v' = sigma^2 I_n``, and the true past inputs; ``"output"``: it is
     handed ``y(k) + v(k)``, ``E v v' = sigma^2 I_ny``, and reconstructs the
-    state as ``C^+ (y + v) = x + C^+ v`` (exact only when ``rank C = n``,
-    which is required). Either way ``u = -K z - K_x E v + G y_ref`` with
-    ``E = I`` or ``C^+`` and ``K_x`` the first ``n`` columns of ``K``, so the
-    noise enters the loop through ``N = -B'_z K_x E``. The *noise gain* is
+    state as ``C^+ (y + v)`` with the model's ``C`` (``rank C = n`` is
+    required, so that ``C^+ C = I``; on a true plant with another ``C'`` the
+    state gain becomes ``K_x C^+ C'``). Either way ``u = -K z - K_x E v + G
+    y_ref`` with ``E = I`` or ``C^+`` and ``K_x`` the first ``n`` columns of
+    ``K``, so the noise enters the loop through ``N = -B'_z K_x E``. The *noise gain* is
     the stationary total output variance per unit noise variance,
     ``lim_k E ||y(k)||^2 / sigma^2 = trace(C'_z S C'_z^T)`` with ``S = A_cl S
     A_cl^T + N N^T`` (the discrete Lyapunov equation), infinite for an
@@ -212,9 +213,7 @@ def linear_feedback(controller, name: str = "") -> LinearFeedback:
     if isinstance(controller, MPC):
         w, b = controller.weights, controller.bounds
         bounded = [
-            k
-            for k in ("u_min", "u_max", "du_min", "du_max", "y_min", "y_max")
-            if np.isfinite(getattr(b, k)).any()
+            k for k in ("u_min", "u_max", "du_min", "du_max", "y_min", "y_max") if np.isfinite(getattr(b, k)).any()
         ]
         reasons = [f"bounds {', '.join(bounded)}"] if bounded else []
         reasons += ["R_delta != 0"] if np.any(w.R_delta) else []
@@ -226,9 +225,7 @@ def linear_feedback(controller, name: str = "") -> LinearFeedback:
                 "Build it with R_delta=0 and no bounds, target or terminal_weight='lqr', or study it by simulation."
             )
         return mpc_feedback(controller.plant, controller.horizon, w.Q, w.R, w.terminal_output_weight, name)
-    raise InvalidTypeError(
-        f"linear_feedback takes a PerfectControl or an MPC, got {type(controller).__name__}."
-    )
+    raise InvalidTypeError(f"linear_feedback takes a PerfectControl or an MPC, got {type(controller).__name__}.")
 
 
 def _matching(feedback: LinearFeedback, plant: Plant) -> Plant:
