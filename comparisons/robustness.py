@@ -479,20 +479,26 @@ def _g(v: float, digits: int = 3) -> str:
 
 
 def elementwise_table(results: list[Result], budget: Budget) -> tuple[list[str], list[list[str]]]:
-    heads = ["plant", "controller", "rho nominal", "noise gain x", "noise gain y"]
-    heads += [f"unstable eps={e:g}" for e in budget.eps_levels]
-    heads += [f"offset eps={NOISE_EPS:g}", f"RMS eps={NOISE_EPS:g}", f"noise gain x eps={NOISE_EPS:g}"]
+    levels = " / ".join(f"{e:g}" for e in budget.eps_levels)
+    at = f"(eps {NOISE_EPS:g})"
+    heads = ["plant", "controller", "rho nominal", "gain x", "gain y", f"unstable, eps = {levels}"]
+    heads += [f"offset {at}", f"RMS {at}", f"gain x {at}"]
     rows = []
     for r in results:
         if r.note:
-            rows.append([r.case, r.controller, r.note] + [""] * (len(heads) - 3))
             continue
         rows.append(
             [r.case, r.controller, _g(r.rho_nominal), _g(r.gain_state, 4), _g(r.gain_output, 4)]
-            + [f"{r.unstable[e]:.0%}" for e in budget.eps_levels]
+            + [" / ".join(f"{r.unstable[e]:.0%}" for e in budget.eps_levels)]
             + [_g(r.offset.get(NOISE_EPS, np.nan)), _g(r.rms.get(NOISE_EPS, np.nan)), _g(r.gain_mismatch, 4)]
         )
     return heads, rows
+
+
+def not_built_table(results: list[Result]) -> tuple[list[str], list[list[str]]]:
+    return ["plant", "controller", "not built: why"], [
+        [r.case, r.controller, r.note.removeprefix("n/a: ")] for r in results if r.note
+    ]
 
 
 def scalar_table(results: list[Result], spreads_of: dict[str, tuple]) -> tuple[list[str], list[list[str]]]:
@@ -517,31 +523,32 @@ def scalar_table(results: list[Result], spreads_of: dict[str, tuple]) -> tuple[l
 
 
 def plot(cases_: list[Case], results: list[Result], budget: Budget, spreads_of: dict):
+    """Per plant: the unstable share against eps (top), the spectral radius against delta (bottom)."""
     from matplotlib.figure import Figure
 
+    colour = {c.name: f"C{i}" for i, c in enumerate(CONTROLLERS)}
     n = len(cases_)
-    fig = Figure(figsize=(3.3 * n, 6.4))
+    fig = Figure(figsize=(3.3 * n, 6.6))
     axes = fig.subplots(2, n, squeeze=False)
     for j, case in enumerate(cases_):
         top, bottom = axes[0][j], axes[1][j]
-        for i, r in enumerate(x for x in results if x.case == case.label and not x.note):
-            style = dict(color=f"C{i}", marker="o", ms=3, lw=1.2, label=r.controller)
-            top.plot(budget.eps_levels, [r.unstable[e] for e in budget.eps_levels], **style)
-            s = spreads_of[case.label][-1]
-            deltas, rhos = r.scalar_rhos[s]
-            bottom.semilogy(deltas, np.maximum(rhos, 1e-12), ".", color=f"C{i}", ms=2)
         s = spreads_of[case.label][-1]
-        if case.plant.n and any(r.closed_form for r in results if r.case == case.label):
+        for r in (x for x in results if x.case == case.label and not x.note):
+            c = colour[r.controller]
+            top.plot(budget.eps_levels, [r.unstable[e] for e in budget.eps_levels], "o-", color=c, ms=3, lw=1.2)
+            deltas, rhos = r.scalar_rhos[s]
+            bottom.plot(deltas, rhos, ".", color=c, ms=2)
+        if any(r.closed_form for r in results if r.case == case.label):
             grid = np.linspace(-s, s, 401)
             rho_A = float(np.abs(np.linalg.eigvals(case.plant.A)).max())
-            bottom.semilogy(
+            bottom.plot(
                 grid,
-                np.maximum(np.abs(grid) ** (1 / case.plant.delay) * rho_A, 1e-12),
+                np.abs(grid) ** (1 / case.plant.delay) * rho_A,
                 "k-",
-                lw=0.8,
-                label="|delta|^(1/d) rho(A)",
+                lw=0.7,
+                label="closed form |delta|^(1/d) rho(A)",
             )
-            bottom.legend(fontsize="x-small")
+            bottom.legend(fontsize="x-small", loc="upper center")
         bottom.axhline(1.0, color="r", lw=0.6)
         top.set_xscale("log")
         top.set_ylim(-0.03, 1.03)
@@ -549,12 +556,15 @@ def plot(cases_: list[Case], results: list[Result], budget: Budget, spreads_of: 
         top.set_xlabel("elementwise mismatch eps", fontsize="small")
         bottom.set_xlabel("scalar mismatch delta", fontsize="small")
         top.grid(True, alpha=0.3)
-        bottom.grid(True, which="both", alpha=0.3)
+        bottom.grid(True, alpha=0.3)
     axes[0][0].set_ylabel("share of unstable loops")
     axes[1][0].set_ylabel("spectral radius of the true loop")
-    axes[0][0].legend(fontsize="x-small")
-    fig.suptitle("Model mismatch: the law with several inverses and MPC, built on the nominal plant")
-    fig.subplots_adjust(left=0.06, right=0.99, bottom=0.08, top=0.9, wspace=0.3, hspace=0.35)  # tight_layout: slow
+    handles = [axes[0][0].plot([], [], "o-", color=colour[c.name], ms=3, label=c.name)[0] for c in CONTROLLERS]
+    fig.legend(handles=handles, loc="upper center", ncol=len(CONTROLLERS), fontsize="small", bbox_to_anchor=(0.5, 0.95))
+    fig.suptitle(
+        "Model mismatch: the law with several inverses and MPC, built on the nominal plant, run on a perturbed one"
+    )
+    fig.subplots_adjust(left=0.06, right=0.99, bottom=0.08, top=0.86, wspace=0.3, hspace=0.35)  # tight_layout: slow
     return fig
 
 
@@ -603,14 +613,16 @@ def main(argv: list[str] | None = None) -> int:
     t1 = elementwise_table(results, budget)
     t2 = scalar_table(results, spreads_of)
     t3 = check_table(checks, subject="plant / controller")
+    t4 = not_built_table(results)
     print(
         f"{budget.samples} perturbed plants per level, seed {SEED}; noise: {budget.noise_runs} runs x "
         f"{budget.noise_steps} steps; {elapsed:.1f} s\n"
     )
-    print(
-        "Elementwise mismatch A o (1 + eps E), B o (1 + eps E); noise gain x: state noise, y: output noise (x = C^+ y)"
-    )
+    print("Elementwise mismatch A o (1 + eps E), B o (1 + eps E); noise gain E||y||^2 / sigma^2, x: state noise,")
+    print("y: output noise (x = C^+ y); offset and RMS: medians over the stable loops")
     print(format_table(*t1))
+    print()
+    print(format_table(*t4))
     print("\nScalar mismatch B' = (1 + delta) B")
     print(format_table(*t2))
     print()
@@ -643,6 +655,8 @@ def main(argv: list[str] | None = None) -> int:
         "## Elementwise mismatch",
         "",
         markdown_table(*t1),
+        "",
+        markdown_table(*t4),
         "",
         "## Scalar mismatch",
         "",

@@ -50,6 +50,7 @@ from ...core.law import PerfectControl
 from ...core.plant import Plant
 from ...core.simulate import simulate
 from ..agreement import compare_at_states
+from ..mismatch import linear_feedback, spectral_radius
 from .spec import canonical_json, cell_id, controller_label
 
 __all__ = ["run_cell", "run_batch", "rerun_cell", "build_plant", "build_controller", "clear_cache", "CACHE_SIZE"]
@@ -267,9 +268,7 @@ def _bound_violation(u: np.ndarray, c: Mapping[str, Any]) -> float:
 
 def _spectral_radius(law: PerfectControl, true_plant: Plant) -> tuple[float, float]:
     nominal = float(np.max(np.abs(law.closed_loop_poles())))
-    aug = true_plant.augmented()
-    true = float(np.max(np.abs(np.linalg.eigvals(aug.A - aug.B @ law.feedback_gain))))
-    return nominal, true
+    return nominal, spectral_radius(linear_feedback(law), true_plant)
 
 
 # ------------------------------------------------------------------ the cell
