@@ -231,7 +231,8 @@ def scalar(plant: Plant, delta: float) -> Plant:
 
 def threshold(plant: Plant) -> float:
     """``rho(A)^-d``: under Theorem 2 the law's loop is unstable iff ``|delta|`` exceeds it."""
-    return float(np.abs(np.linalg.eigvals(plant.A)).max()) ** (-plant.delay)
+    rho = float(np.abs(np.linalg.eigvals(plant.A)).max())
+    return rho ** (-plant.delay) if rho > 0 else float("inf")
 
 
 def scalar_poles(plant: Plant, delta: float) -> np.ndarray:

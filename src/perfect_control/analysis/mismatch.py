@@ -71,6 +71,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
+from .._validation import read_only
 from ..core.inverses import numerical_rank
 from ..core.law import PerfectControl
 from ..core.plant import Plant, as_plant
@@ -128,6 +129,7 @@ class LinearFeedback:
                     f"LinearFeedback: {what} must have shape {shape} for the model (n = {p.n}, nu = {p.nu}, "
                     f"ny = {p.ny}, d = {p.delay}), got {np.shape(gain)}."
                 )
+            object.__setattr__(self, what, read_only(gain))  # a frozen result: its gains too
 
     @property
     def gain(self) -> np.ndarray:
