@@ -21,6 +21,7 @@ from .core.inverses import (
     sigma_inverse,
 )
 from .core.law import PerfectControl, control_zeros
+from .core.minimum_energy import MinimumEnergy, MinimumEnergyControl, minimum_energy
 from .core.plant import Plant
 from .core.simulate import BatchTrajectory, Trajectory, simulate, simulate_batch
 from .core.steady_state import SteadyState, steady_state
@@ -105,6 +106,9 @@ __all__ = [
     "control_zeros",
     "steady_state",
     "SteadyState",
+    "minimum_energy",
+    "MinimumEnergy",
+    "MinimumEnergyControl",
     "load_plant",
     "PlantSpec",
     "PlantFileError",
