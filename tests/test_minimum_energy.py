@@ -11,6 +11,7 @@ import pickle
 
 import numpy as np
 import pytest
+import scipy.linalg
 
 from perfect_control import (
     PAPER_EXAMPLES,
@@ -295,14 +296,95 @@ def test_bad_input_is_refused():
         minimum_energy(plant, x0, np.zeros((plant.delay, plant.nu)))  # one row too many
     with pytest.raises(InvalidTypeError):
         minimum_energy("paper-b", x0)
-    # rank CB = 2 < rank C = 3: C A has a part outside range(CB), which no input reaches
-    rng = np.random.default_rng(5)
-    deficient = random_plant(rng, 4, 3, 3, 1, rank_B=2)
+    # rank CB = 2 < rank C = 3: from a generic state C A xi has a part outside range(CB) that no input reaches
+    deficient, _ = _deficient_by_B()
     assert np.linalg.matrix_rank(deficient.CB) == 2 < np.linalg.matrix_rank(deficient.C)
-    with pytest.raises(RankConditionError, match="perfect regulation from every initial state is impossible"):
-        minimum_energy(deficient, np.ones(4))
-    with pytest.raises(RankConditionError, match="impossible"):
-        MinimumEnergyControl(deficient)
+    x0 = np.random.default_rng(6).standard_normal(deficient.n)
+    with pytest.raises(RankConditionError, match="perfect regulation is impossible from this initial state"):
+        minimum_energy(deficient, x0)
+    E_T, residual = _stacked_minimum(deficient, x0, None, 30)
+    assert residual > 1e-3  # the oracle agrees: y(d..T+d-1) = 0 has no solution from there
+
+
+def _deficient_by_B():
+    """rank B = rank CB = 2 < rank C = 3: ker CB = ker B, so B N = 0 and the free inputs do nothing."""
+    return random_plant(np.random.default_rng(5), 4, 3, 3, 1, rank_B=2), None
+
+
+def _deficient_by_C():
+    """rank B = 3, rank CB = 2 < rank C = 3: one input acts along ker C, so B N != 0; d = 2."""
+    rng = np.random.default_rng(41)
+    n = 5
+    A = rng.standard_normal((n, n))
+    A *= 0.9 / np.abs(np.linalg.eigvals(A)).max()
+    C = rng.standard_normal((3, n))
+    kernel = np.linalg.svd(C)[2][-1]  # C kernel = 0
+    B = np.column_stack([rng.standard_normal((n, 2)), kernel])
+    return Plant(A, B, C, 2), rng
+
+
+def _feasible_subspace(plant, T):
+    """The states x(d-1) (zero history, so x0 = A^-(d-1) x(d-1)) from which y(d..T+d-1) = 0 has a solution.
+
+    From rollouts: ``Y_free = O x0`` column by column, the stacked input map ``G`` as in ``_stacked_minimum``;
+    feasible iff ``(I - G G^+) O x0 = 0``.
+    """
+    d, nu, ny, n = plant.delay, plant.nu, plant.ny, plant.n
+    steps = T + d
+    O = np.column_stack(
+        [simulate(plant, _OpenLoop(np.zeros((steps, nu))), e, steps).y[d : T + d].ravel() for e in np.eye(n)]
+    )
+    responses = []
+    for i in range(nu):
+        U = np.zeros((steps, nu))
+        U[0, i] = 1.0
+        responses.append(simulate(plant, _OpenLoop(U), np.zeros(n), steps).y)
+    G = np.zeros((T * ny, T * nu))
+    for j in range(T):
+        for i in range(nu):
+            column = np.zeros((T, ny))
+            column[j:] = responses[i][d : T + d - j]
+            G[:, j * nu + i] = column.ravel()
+    residual = (np.eye(T * ny) - G @ np.linalg.pinv(G)) @ O
+    x0s = scipy.linalg.null_space(residual, rcond=1e-9)
+    return np.linalg.matrix_power(plant.A, d - 1) @ x0s
+
+
+@pytest.mark.parametrize("make", [_deficient_by_B, _deficient_by_C], ids=["B-deficient", "C-kernel"])
+def test_outside_range_cb_the_regulable_states_are_the_feasible_ones_at_the_least_energy(make):
+    plant, _ = make()
+    M = plant.CB
+    assert np.linalg.matrix_rank(M) < np.linalg.matrix_rank(plant.C)
+    controller = MinimumEnergyControl(plant)
+    V = controller.regulable_basis
+    feasible = _feasible_subspace(plant, 30)
+    assert 0 < V.shape[1] == feasible.shape[1] < plant.n
+    assert scipy.linalg.subspace_angles(V, feasible).max() < 1e-9  # the same subspace (seen: ~1e-15)
+    rng = np.random.default_rng(9)
+    for _ in range(3):
+        xi = V @ rng.standard_normal(V.shape[1])
+        x0 = np.linalg.solve(np.linalg.matrix_power(plant.A, plant.delay - 1), xi)
+        result = minimum_energy(plant, x0)
+        assert result.finite and "does not keep" in result.reason
+        E_T, residual = _stacked_minimum(plant, x0, None, HORIZON)
+        assert residual <= 1e-10
+        assert E_T == pytest.approx(result.energy, rel=LSTSQ_RTOL)
+        # a short rollout: the loop across V* may be unstable, so rounding that leaves V* would grow in a long one
+        run = simulate(plant, result.controller, x0, 30)
+        assert np.abs(run.y[plant.delay :]).max() <= 1e-9
+        assert float(np.sum(run.u**2)) == pytest.approx(result.energy, rel=1e-8)
+
+
+def test_with_free_inputs_along_ker_c_they_are_needed_to_regulate():
+    plant, _ = _deficient_by_C()
+    controller = MinimumEnergyControl(plant)
+    assert np.linalg.norm(plant.B @ controller.kernel_basis) > 0.5
+    xi = controller.regulable_basis[:, 0]
+    x0 = np.linalg.solve(plant.A, xi)
+    law = simulate(plant, PerfectControl(plant), x0, 10)
+    assert np.abs(law.y[plant.delay :]).max() > 1e-6  # the Moore–Penrose law does not regulate perfectly here
+    run = simulate(plant, controller, x0, 10)
+    assert np.abs(run.y[plant.delay :]).max() <= 1e-12
 
 
 def test_the_result_is_frozen():
@@ -324,4 +406,4 @@ def test_on_the_quadruple_tank_every_perfect_regulating_input_has_infinite_energ
     assert result.degrees_of_freedom == 0 and not result.finite
     assert "1.067" in result.reason
     energies = [_stacked_minimum(tank, np.ones(tank.n), None, T)[0] for T in (40, 80)]
-    assert energies[1] > 10 * energies[0]  # the stacked minimum grows with the horizon (1.067^80 ~ 180)
+    assert energies[1] > 20 * energies[0]  # the stacked minimum grows with the horizon (seen: 0.091, 6.5)

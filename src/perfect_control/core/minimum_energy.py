@@ -8,19 +8,14 @@ u(k)``, and the inputs given before ``k = 0`` fix
 
 *Perfect regulation*, ``y(k) = 0`` for every ``k >= d``, is ``C A xi(k) + M
 u(k) = 0`` for every ``k >= 0``; the problem is to meet it with the least
-``E = sum_{k>=0} ||u(k)||^2`` (``u(-d+1), ..., u(-1)`` are given, not
+energy ``sum_{k>=0} ||u(k)||^2`` (``u(-d+1), ..., u(-1)`` are given, not
 counted; ``y(0), ..., y(d-1)`` no input can move).
 
-**When it is possible.** With ``r = rank M`` and ``U_perp`` spanning the
-orthogonal complement of ``range(M)``, the part ``U_perp^T C A xi(k)`` is
-beyond every input, so perfect regulation from every initial state needs
-``range(C A)`` inside ``range(M)``. That holds when ``rank M = ny`` and when
-``rank M = rank C`` (then ``range M = range C``; e.g. under Theorem 2); other
-plants are refused (:class:`~perfect_control.errors.RankConditionError`).
-
-**The reduction to an LQ problem.** The inputs that meet the constraint are
-``u(k) = -M^+ C A xi(k) + N w(k)``, ``N`` an orthonormal basis of ``ker M``
-(``nu - r`` columns, the *degrees of freedom*), and then
+**The reduction to an LQ problem.** With ``r = rank M``, ``U_perp``
+spanning the orthogonal complement of ``range(M)`` and ``N`` an orthonormal
+basis of ``ker M`` (``nu - r`` columns, the *degrees of freedom*), the
+constraint splits into ``E xi(k) = 0`` with ``E = U_perp^T C A`` (beyond
+every input) and ``u(k) = -M^+ C A xi(k) + N w(k)``. Then
 
 .. math::
 
@@ -30,8 +25,24 @@ plants are refused (:class:`~perfect_control.errors.RankConditionError`).
     \\qquad G = M^+ C A,
 
 because ``M^+ C A xi`` lies in ``range(M^T)``, orthogonal to ``ker M``. So
-``E`` is the cost of the infinite-horizon LQ problem with state ``xi``, input
-``w``, ``Q = G^T G`` and ``R = I``; ``w = 0`` is the Moore–Penrose law.
+the energy is the cost of the infinite-horizon LQ problem with state ``xi``,
+input ``w``, ``Q = G^T G`` and ``R = I``; ``w = 0`` is the Moore–Penrose law.
+
+**When it is possible.** ``E = 0`` -- ``range(C A)`` inside ``range(M)`` --
+when ``rank M = ny`` and when ``rank M = rank C`` (then ``range M = range C``;
+e.g. under Theorem 2): perfect regulation is possible from every state, and
+the Moore–Penrose law achieves it. Otherwise ``E xi(k) = 0`` must be kept
+for every ``k``, which is possible exactly from the *output-nulling
+subspace* ``V*``, the largest subspace inside ``ker E`` that ``Phi_0`` maps
+into itself plus ``range(B N)`` (:attr:`MinimumEnergyControl.regulable_basis`);
+from ``xi(0)`` outside it :func:`minimum_energy` raises
+:class:`~perfect_control.errors.RankConditionError`. On ``V*`` the free
+inputs that keep ``xi(k+1)`` in ``V*`` are ``w = F xi + L v`` with ``S = I -
+V V^T``, ``F = -(S B N)^+ S Phi_0`` and ``L`` spanning ``ker(S B N)``;
+``||w||^2 = ||F xi||^2 + ||v||^2``, so the same LQ problem is solved on ``V*``
+with ``Phi_0 + B N F``, input ``B N L`` and ``G`` stacked over ``F``. The
+loop across ``V*`` (the modes outside it) is not the controller's to choose:
+when it is unstable, rounding that leaves ``V*`` grows.
 
 **Which Riccati solution.** The least cost is the limit of the
 finite-horizon ones, the *smallest* positive semidefinite solution of the
@@ -52,24 +63,26 @@ detectable. The module therefore
 3. on ``W`` solves the Riccati equation
    (:func:`scipy.linalg.solve_discrete_are`; the Lyapunov equation when no
    free input reaches ``W``); ``(G, Phi_0)`` restricted to ``W`` is observable,
-   so its stabilising solution ``P_W`` is the smallest one. Then ``E =
-   eta^T P_W eta`` with ``eta`` the coordinates of ``xi(0)`` in ``W``, and
+   so its stabilising solution ``P_W`` is the smallest one. The energy is
+   then ``eta^T P_W eta`` with ``eta`` the coordinates of ``xi(0)`` in ``W``, and
    ``w = -K xi`` attains it.
 
 **Special cases.** Without degrees of freedom (``rank M = nu``) the
-perfect-regulating input is unique, the law's, and ``E`` is the sum of its
+perfect-regulating input is unique, the law's, and the energy is the sum of its
 ``||u||^2``: finite iff the seen part of ``xi(0)`` lies in the stable modal
 subspace of ``Phi_0``. Under Theorem 2 (``rank B = rank C = n``) ``ker M = ker
 B``, so ``B N = 0`` and ``Phi_0 = (I - B B^+) A = 0``: the free inputs cannot
-help, the Moore–Penrose law is the minimum-energy one and ``E = ||B^+ A
+help, the Moore–Penrose law is the minimum-energy one and the energy is ``||B^+ A
 xi(0)||^2``, which is ``||B^+ A^d x_0||^2`` for a zero history.
 
-Rounding: the zero tests (``U_perp^T C A = 0``, the unobservable and
-reachable subspaces) count a singular value as zero when it is at most
+Rounding: the zero tests (``U_perp^T C A = 0``, the unobservable,
+reachable and output-nulling subspaces) count a singular value as zero when it is at most
 ``RTOL_FACTOR`` times the first-order rounding of the data it comes from
 (see the helpers); a pole is inside the unit circle when ``|lambda| < 1 -
 UNIT_CIRCLE_BAND`` (:mod:`~perfect_control.core._closed_loop`); ``xi(0)`` lies
-in ``W`` when its component outside is at most ``SUBSPACE_RTOL ||xi_seen||``.
+in ``W`` (in ``V*``) when its component outside is at most ``SUBSPACE_RTOL``
+times its norm (``SUBSPACE_RTOL = 1e-8``: far above the rounding of an
+orthonormal basis, far below a component put in on purpose).
 """
 
 from __future__ import annotations
@@ -77,187 +90,45 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 
-from ..errors import NonFiniteError, RankConditionError, SolverError
-from ._closed_loop import RTOL_FACTOR, UNIT_CIRCLE_BAND, loop_matrix
+from ..errors import RankConditionError
+from ._closed_loop import RTOL_FACTOR, loop_matrix
+from ._energy_lq import (
+    SUBSPACE_RTOL,
+    kernel_basis,
+    norm,
+    output_nulling_subspace,
+    reduction_energy,
+    solve_reduction,
+)
+from .inverses import pinv
 from .law import PerfectControl
 from .plant import Plant, as_plant
 
-__all__ = ["MinimumEnergy", "MinimumEnergyControl", "minimum_energy", "SUBSPACE_RTOL"]
-
-#: Relative size of the component of ``xi(0)`` outside the stabilisable
-#: subspace below which it counts as inside: ``1e-8``, far above the rounding
-#: of an orthonormal basis (``n eps`` times the conditioning of the subspace)
-#: and far below a component a user would put in on purpose.
-SUBSPACE_RTOL = 1e-8
+__all__ = ["MinimumEnergy", "MinimumEnergyControl", "minimum_energy"]
 
 _EPS = float(np.finfo(np.float64).eps)
 
 
-def _norm(M: np.ndarray) -> float:
-    return float(np.linalg.norm(M, 2)) if M.size else 0.0
-
-
-def _range_basis(M: np.ndarray, tol: float) -> np.ndarray:
-    """An orthonormal basis of ``range(M)``: the left singular vectors whose singular value exceeds ``tol``."""
-    if M.size == 0:
-        return np.zeros((M.shape[0], 0))
-    U, s, _ = np.linalg.svd(M, full_matrices=False)
-    return U[:, s > tol]
-
-
-def _complement(V: np.ndarray) -> np.ndarray:
-    """An orthonormal basis of the orthogonal complement of the columns of ``V`` (orthonormal)."""
-    n, k = V.shape
-    if k == 0:
-        return np.eye(n)
-    U = np.linalg.svd(V, full_matrices=True)[0]
-    return U[:, k:]
-
-
-def _seen_subspace(Phi: np.ndarray, G: np.ndarray, a_scale: float) -> np.ndarray:
-    """An orthonormal basis of the orthogonal complement of the unobservable subspace of ``(G, Phi)``.
-
-    The unobservable subspace is the kernel of ``[G; G Phi; ...; G Phi^(n-1)]``,
-    computed with ``G`` scaled to unit norm and ``Phi`` divided by
-    ``max(||Phi||, a_scale)`` (a positive scaling per block leaves the kernel
-    unchanged; ``a_scale = ||A||`` keeps a ``Phi`` that is rounding of zero,
-    as under Theorem 2, from being blown up to unit norm). Block ``j`` carries a rounding of about
-    ``(j + 1) n eps``, so a singular value counts as zero when it is at most
-    ``RTOL_FACTOR n^2 max(rows) eps`` (the stacked matrix has norm at most
-    ``sqrt(n)``).
-    """
-    n = Phi.shape[0]
-    g, p = _norm(G), max(_norm(Phi), a_scale)
-    if g == 0.0:
-        return np.zeros((n, 0))
-    Gs, Ps = G / g, (Phi / p if p > 0 else Phi)
-    blocks = [Gs]
-    for _ in range(n - 1):
-        blocks.append(blocks[-1] @ Ps)
-    O = np.vstack(blocks)
-    _, s, Vt = np.linalg.svd(O, full_matrices=False)
-    tol = RTOL_FACTOR * n * n * max(O.shape) * _EPS
-    return Vt[s > tol].T
-
-
-def _reachable_subspace(A: np.ndarray, B: np.ndarray, b_scale: float) -> np.ndarray:
-    """An orthonormal basis of ``range [B, A B, ..., A^(n-1) B]`` (orthonormal Krylov iteration).
-
-    ``B`` counts as zero below ``RTOL_FACTOR max(n, m) eps b_scale`` (``b_scale``
-    the size of its rounding: for ``B N``, ``||B||`` times the conditioning
-    ``||C|| ||B|| / sigma_r`` of the computed ``N``); each new
-    direction ``A V`` (``V`` orthonormal) below ``RTOL_FACTOR n eps max(1, ||A||)``.
-    """
-    n, m = B.shape
-    R = _range_basis(B, RTOL_FACTOR * max(n, m, 1) * _EPS * b_scale)
-    tol = RTOL_FACTOR * max(n, 1) * _EPS * max(1.0, _norm(A))
-    while 0 < R.shape[1] < n:
-        grown = _range_basis(np.hstack([R, A @ R]), tol)
-        if grown.shape[1] <= R.shape[1]:
-            break
-        R = grown
-    return R
-
-
-def _stable_subspace(A: np.ndarray) -> np.ndarray:
-    """An orthonormal basis of the modal subspace of the poles with ``|lambda| < 1 - UNIT_CIRCLE_BAND`` (ordered Schur)."""
-    if A.shape[0] == 0:
-        return np.zeros((0, 0))
-    inside = (1.0 - UNIT_CIRCLE_BAND) ** 2
-    _, Z, sdim = scipy.linalg.schur(A, output="real", sort=lambda re, im: re * re + im * im < inside)
-    return Z[:, :sdim]
-
-
-@dataclass(frozen=True)
-class _EnergyReduction:
-    """The LQ problem on the degrees of freedom, solved once per plant (module docstring).
-
-    ``basis`` (n x w) is ``W`` in the coordinates of ``xi``; ``cost`` (w x w)
-    is ``P_W``; ``gain`` (m x n) is ``K`` of ``w = -K xi``; ``seen`` (n x o) the
-    basis of the seen part; ``excluded`` the poles of the modes outside ``W``.
-    """
-
-    basis: np.ndarray
-    cost: np.ndarray
-    gain: np.ndarray
-    seen: np.ndarray
-    excluded: np.ndarray
-
-
-def _solve_reduction(
-    Phi: np.ndarray, BN: np.ndarray, G: np.ndarray, a_scale: float, b_scale: float
-) -> _EnergyReduction:
-    """Minimise ``sum ||G xi||^2 + ||w||^2`` subject to ``xi(k+1) = Phi xi + BN w`` (steps 1-3 of the module docstring)."""
-    n, m = BN.shape
-    T = _seen_subspace(Phi, G, a_scale)
-    A_o, B_o, G_o = T.T @ Phi @ T, T.T @ BN, G @ T
-    o = T.shape[1]
-    reach = _reachable_subspace(A_o, B_o, b_scale)
-    stable = _stable_subspace(A_o)
-    span = np.hstack([reach, stable])
-    W = _range_basis(span, RTOL_FACTOR * max(o, 1) * _EPS)  # both parts orthonormal: singular values <= sqrt(2)
-    if W.shape[1] == o:
-        W = np.eye(o)
-    rest = _complement(W)
-    excluded = np.linalg.eigvals(rest.T @ A_o @ rest) if rest.shape[1] else np.zeros(0, dtype=complex)
-    A_w, B_w, G_w = W.T @ A_o @ W, W.T @ B_o, G_o @ W
-    Q = G_w.T @ G_w
-    w = W.shape[1]
-    gain_w = np.zeros((m, w))
-    try:
-        if w == 0:
-            P = np.zeros((0, 0))
-        elif reach.shape[1] == 0:  # no free input reaches the seen part: the Lyapunov equation of the law's loop
-            P = scipy.linalg.solve_discrete_lyapunov(A_w.T, Q)
-        else:
-            P = scipy.linalg.solve_discrete_are(A_w, B_w, Q, np.eye(m))
-            gain_w = np.linalg.solve(np.eye(m) + B_w.T @ P @ B_w, B_w.T @ P @ A_w)
-    except (np.linalg.LinAlgError, ValueError) as exc:
-        raise SolverError(
-            f"the Riccati equation of the minimum-energy problem could not be solved ({exc}): the loop on the "
-            "degrees of freedom is too badly conditioned. Rescale the plant's states or inputs."
-        ) from exc
-    P = (P + P.T) / 2
-    if not (np.isfinite(P).all() and np.isfinite(gain_w).all()):
-        raise NonFiniteError(
-            "the minimum-energy cost matrix is not finite: the Riccati solution overflowed. Rescale the plant."
-        )
-    V = T @ W
-    for a in (V, P, excluded):
-        a.setflags(write=False)
-    gain = gain_w @ V.T
-    gain.setflags(write=False)
-    return _EnergyReduction(basis=V, cost=P, gain=gain, seen=T, excluded=excluded)
-
-
-def _check_regulable(plant: Plant, r: int) -> None:
-    """Refuse a plant on which ``range(C A)`` is not inside ``range(C B)`` (module docstring).
+def _unreachable_output_map(plant: Plant, r: int) -> np.ndarray:
+    """``E = U_perp^T C A``, the part of ``C A xi`` outside ``range(C B)``; an empty (0, n) matrix when it is zero.
 
     ``U_perp`` is computed from the SVD of ``M``; its angle to the exact
-    complement is about ``max(dims) eps ||C|| ||B|| / sigma_r``, so ``||U_perp^T
-    C A||`` counts as zero below ``RTOL_FACTOR`` times that times ``||C A||``
-    (plus ``n eps ||C|| ||A||``, the rounding of ``C A``).
+    complement is about ``max(dims) eps ||C|| ||B|| / sigma_r``, so ``||E||``
+    counts as zero below ``RTOL_FACTOR`` times that times ``||C A||`` (plus
+    ``n eps ||C|| ||A||``, the rounding of ``C A``).
     """
     M, C, A, B = plant.CB, plant.C, plant.A, plant.B
     ny = plant.ny
     if r == ny:
-        return
+        return np.zeros((0, plant.n))
     U, s, _ = np.linalg.svd(M, full_matrices=True)
     CA = C @ A
     E = U[:, r:].T @ CA
     dims = max(plant.n, plant.nu, ny)
-    angle = dims * _EPS * _norm(C) * _norm(B) / s[r - 1] if r > 0 else 0.0
-    tol = RTOL_FACTOR * (angle * _norm(CA) + dims * _EPS * _norm(C) * _norm(A))
-    size = _norm(E)
-    if size > tol:
-        raise RankConditionError(
-            f"perfect regulation from every initial state is impossible on this plant: rank CB = {r} < ny = {ny} "
-            f"and C A has a part outside range(CB) (size {size:.3g}, rounding {tol:.3g}), which no input can "
-            "cancel. minimum_energy needs range(C A) inside range(C B): rank CB = ny, or rank CB = rank C (e.g. "
-            "under Theorem 2, rank B = rank C = n)."
-        )
+    angle = dims * _EPS * norm(C) * norm(B) / s[r - 1] if r > 0 else 0.0
+    tol = RTOL_FACTOR * (angle * norm(CA) + dims * _EPS * norm(C) * norm(A))
+    return E if norm(E) > tol else np.zeros((0, plant.n))
 
 
 class MinimumEnergyControl(PerfectControl):
@@ -268,14 +139,14 @@ class MinimumEnergyControl(PerfectControl):
         u(k) = -M^+ C A \\, \\xi(k) - N K \\xi(k) + M^+ y_{ref}(k+d), \\qquad
         \\xi(k) = A^{d-1} x(k) + \\sum_{p=1}^{d-1} A^{p-1} B \\, u(k-p),
 
-    with ``N`` an orthonormal basis of ``ker CB`` and ``K`` the LQ gain of the
+    with ``N`` an orthonormal basis of ``ker CB`` and ``K`` the gain of the
     module docstring (``K = 0`` without degrees of freedom, or when they
     cannot lower the energy: the Moore–Penrose law). Since ``C B N = 0`` the
-    output is that of the law, ``y(k+d) = C B (CB)^+ y_ref`` on plants the
-    module accepts; with ``y_ref = 0`` the total energy from any initial
-    state is the least perfect regulation allows
-    (:func:`minimum_energy`). The least-energy claim is for ``y_ref = 0``;
-    a reference enters through the law's ``M^+ y_ref`` alone.
+    output ``y(k+d)`` differs from the law's only through the states the free
+    inputs move; with ``y_ref = 0``, from every state from which perfect
+    regulation is possible, the output is zero from ``k = d`` and the total
+    energy the least (:func:`minimum_energy`). The least-energy claim is for
+    ``y_ref = 0``; a reference enters through the law's ``M^+ y_ref`` alone.
 
     It is a :class:`~perfect_control.core.law.PerfectControl` whose state and
     history gains carry the extra ``-N K A^(d-1)`` and ``-N K [B, A B, ...,
@@ -295,12 +166,14 @@ class MinimumEnergyControl(PerfectControl):
         ``N``, shape (nu, nu - rank CB).
     dof_gain:
         ``K``, shape (nu - rank CB, n): ``w = -K xi``.
+    regulable_basis:
+        An orthonormal basis of the subspace of ``xi(0)`` from which perfect
+        regulation is possible, shape (n, v): the identity when ``range(C A)``
+        lies inside ``range(C B)``, the output-nulling subspace ``V*``
+        otherwise (module docstring).
 
     Raises
     ------
-    RankConditionError
-        ``range(C A)`` is not inside ``range(C B)``: perfect regulation is
-        impossible from some initial states.
     SolverError
         The Riccati equation could not be solved.
     """
@@ -308,26 +181,44 @@ class MinimumEnergyControl(PerfectControl):
     def __init__(self, plant: Plant, tol: float | None = None) -> None:
         super().__init__(plant, inverse="pinv", tol=tol, reference="paper")
         plant = self.plant
-        r = self.rank_decision.rank
-        _check_regulable(plant, r)
+        r, n, nu = self.rank_decision.rank, plant.n, plant.nu
         A, B, C, X = plant.A, plant.B, plant.C, self.inverse
-        N = np.linalg.svd(plant.CB, full_matrices=True)[2][r:].T if r < plant.nu else np.zeros((plant.nu, 0))
+        N = np.linalg.svd(plant.CB, full_matrices=True)[2][r:].T if r < nu else np.zeros((nu, 0))
         Phi0 = loop_matrix(A, B, C, X)
-        G, a_scale = X @ (C @ A), _norm(A)
+        G, a_scale = X @ (C @ A), norm(A)
         # B N is rounding when ker CB = ker B (Theorem 2): N's angle error is about eps ||C|| ||B|| / sigma_r
         sigma_r = self.rank_decision.sigma_above if r else 1.0
-        b_scale = _norm(B) * max(1.0, _norm(C) * _norm(B) / sigma_r)
-        self._reduction = _solve_reduction(Phi0, B @ N, G, a_scale, b_scale)
-        self._law_reduction = _solve_reduction(Phi0, np.zeros((plant.n, 0)), G, a_scale, b_scale)
-        self.kernel_basis, self.dof_gain = N, self._reduction.gain
+        b_scale = norm(B) * max(1.0, norm(C) * norm(B) / sigma_r)
+        BN = B @ N
+        E = _unreachable_output_map(plant, r)
+        V = output_nulling_subspace(Phi0, BN, E, a_scale, b_scale)
+        # on V: w = F xi + L v keeps xi(k+1) in V; ||w||^2 = ||F xi||^2 + ||v||^2 (orthogonal parts)
+        if V.shape[1] == n:
+            F, L = np.zeros((N.shape[1], n)), np.eye(N.shape[1])
+        else:
+            S = np.eye(n) - V @ V.T
+            zero = RTOL_FACTOR * max(n, nu) * _EPS * b_scale
+            F = -pinv(S @ BN, zero) @ (S @ Phi0)
+            L = kernel_basis(S @ BN, zero)
+        reduced = solve_reduction(V.T @ (Phi0 + BN @ F) @ V, V.T @ BN @ L, np.vstack([G, F]) @ V, a_scale, b_scale)
+        self._reduction, self.regulable_basis = reduced, V
+        self._perfect = E.shape[0] == 0  # range(C A) inside range(C B): the law itself regulates perfectly
+        self._law_reduction = solve_reduction(Phi0, np.zeros((n, 0)), G, a_scale, b_scale)
+        self.kernel_basis, self.dof_gain = N, L @ reduced.gain @ V.T - F
         NK = N @ self.dof_gain
         T = self._prediction_matrix()
-        n = plant.n
         self.state_gain = self.state_gain - NK @ T[:, :n]
         self.history_gain = self.history_gain - NK @ T[:, n:]
         self._check_gains(*plant.free_response_matrices)
         self._gain = np.hstack([self.state_gain, self.history_gain, self.reference_gain])
-        for a in (self.kernel_basis, self.state_gain, self.history_gain, self._gain):
+        for a in (
+            self.kernel_basis,
+            self.dof_gain,
+            self.regulable_basis,
+            self.state_gain,
+            self.history_gain,
+            self._gain,
+        ):
             a.setflags(write=False)
 
     def _prediction_matrix(self) -> np.ndarray:
@@ -349,24 +240,14 @@ class MinimumEnergyControl(PerfectControl):
 
         ``P = V P_W V^T`` with ``V`` the basis of the stabilisable subspace
         ``W`` (module docstring); outside it (and the unseen subspace) the
-        energy is infinite, which ``P`` does not show: use :func:`minimum_energy`.
+        energy is infinite, or perfect regulation impossible, which ``P`` does
+        not show: use :func:`minimum_energy`.
         """
-        V = self._reduction.basis
+        V = self.regulable_basis @ self._reduction.basis
         return V @ self._reduction.cost @ V.T
 
     def __repr__(self) -> str:
         return f"MinimumEnergyControl({self.plant!r})"
-
-
-def _energy(reduction: _EnergyReduction, xi: np.ndarray) -> tuple[float, np.ndarray]:
-    """The least cost from ``xi`` (inf outside the stabilisable subspace) and the poles it would excite there."""
-    seen = reduction.seen.T @ xi
-    V = reduction.basis
-    eta = V.T @ xi
-    outside = seen - (reduction.seen.T @ V) @ eta
-    if _norm(outside) > SUBSPACE_RTOL * _norm(seen):
-        return float("inf"), reduction.excluded
-    return max(float(eta @ reduction.cost @ eta), 0.0), np.zeros(0, dtype=complex)
 
 
 def _poles_text(poles: np.ndarray) -> str:
@@ -398,7 +279,9 @@ class MinimumEnergy:
         ``xi(0) = x(d-1)``, fixed by ``x0`` and the history.
     law_energy:
         The Moore–Penrose law's ``sum_{k>=0} ||u(k)||^2`` from the same state
-        (``inf`` when it diverges); never below ``energy``.
+        (``inf`` when it diverges); never below ``energy`` when ``range(C A)``
+        lies inside ``range(C B)``. Otherwise the law does not keep ``y = 0``
+        and its energy can be below.
     degrees_of_freedom:
         ``nu - rank CB``, the number of free inputs ``w``.
     spectral_radius:
@@ -416,7 +299,7 @@ class MinimumEnergy:
     spectral_radius: float
 
 
-def _reason(energy: float, law: float, dof: int, excluded: np.ndarray, law_excluded: np.ndarray) -> str:
+def _reason(energy: float, law: float, dof: int, excluded: np.ndarray, law_excluded: np.ndarray, perfect: bool) -> str:
     free = f"{dof} free input{'s' if dof != 1 else ''} in ker CB"
     if not np.isfinite(energy):
         free = (
@@ -427,6 +310,11 @@ def _reason(energy: float, law: float, dof: int, excluded: np.ndarray, law_exclu
         return (
             f"infinite: x(d-1) excites modes of the loop with |pole| {_poles_text(excluded)} >= 1 that the output "
             f"sees and {free}, so every input keeping y(k >= d) = 0 persists or grows."
+        )
+    if not perfect:
+        return (
+            "range(C A) is not inside range(CB), so the Moore–Penrose law does not keep y(k >= d) = 0 here; this "
+            f"least energy uses the {free} to hold x(k+d-1) in the subspace from which it can be kept."
         )
     if dof == 0:
         return "the perfect-regulating input is unique (rank CB = nu: no degrees of freedom): it is the law's."
@@ -445,7 +333,8 @@ def minimum_energy(plant: Plant, x0, u_history=None, tol: float | None = None) -
 
     The LQ problem on the degrees of freedom ``ker CB`` of the module
     docstring: ``energy = eta^T P_W eta`` with ``eta`` the coordinates of
-    ``xi(0) = x(d-1)`` in the stabilisable subspace, attained by
+    ``xi(0) = x(d-1)`` in the stabilisable subspace (inside ``V*`` when
+    ``range(C A)`` is not inside ``range(C B)``), attained by
     :class:`MinimumEnergyControl`. Under Theorem 2 it is ``||B^+ A xi(0)||^2``
     (``||B^+ A^d x0||^2`` for a zero history), the Moore–Penrose law's.
 
@@ -470,8 +359,9 @@ def minimum_energy(plant: Plant, x0, u_history=None, tol: float | None = None) -
     Raises
     ------
     RankConditionError
-        ``rank CB < ny`` and ``range(C A)`` is not inside ``range(C B)``:
-        perfect regulation is impossible from some initial states.
+        Perfect regulation is impossible from this state: ``range(C A)`` is
+        not inside ``range(C B)`` and ``x(d-1)`` lies outside the
+        output-nulling subspace ``V*`` (module docstring).
     DimensionError, NonFiniteError
         ``x0`` or ``u_history`` of the wrong shape or not finite.
 
@@ -491,19 +381,30 @@ def minimum_energy(plant: Plant, x0, u_history=None, tol: float | None = None) -
     controller = MinimumEnergyControl(plant, tol=tol)
     xi = controller.predicted_state(x0, u_history)
     xi.setflags(write=False)
-    energy, excluded = _energy(controller._reduction, xi)
-    law, law_excluded = _energy(controller._law_reduction, xi)
-    law = max(law, energy)  # the law is one of the candidates: rounding may put it a hair below
+    V = controller.regulable_basis
+    eta = V.T @ xi
+    outside = norm(xi - V @ eta)
+    if outside > SUBSPACE_RTOL * norm(xi):
+        raise RankConditionError(
+            f"perfect regulation is impossible from this initial state: rank CB = {controller.rank_decision.rank} "
+            f"< ny = {plant.ny} and C A has a part outside range(CB) that no input reaches, so y(k >= d) = 0 can be "
+            f"kept only from x(d-1) in a subspace of dimension {V.shape[1]} of {plant.n}; this x(d-1) has a part "
+            f"of size {outside:.3g} (relative {outside / norm(xi):.3g}) outside it. "
+            "MinimumEnergyControl(plant).regulable_basis spans the states it can start from."
+        )
+    energy, excluded = reduction_energy(controller._reduction, eta)
+    law, law_excluded = reduction_energy(controller._law_reduction, xi)
+    if controller._perfect:
+        law = max(law, energy)  # the law is one of the candidates: rounding may put it a hair below
     dof = controller.kernel_basis.shape[1]
-    n = plant.n
     loop = loop_matrix(plant.A, plant.B, plant.C, controller.inverse) - plant.B @ (
         controller.kernel_basis @ controller.dof_gain
     )
-    rho = float(np.abs(np.linalg.eigvals(loop)).max()) if n else 0.0
+    rho = float(np.abs(np.linalg.eigvals(loop)).max()) if plant.n else 0.0
     return MinimumEnergy(
         energy=energy,
         finite=bool(np.isfinite(energy)),
-        reason=_reason(energy, law, dof, excluded, law_excluded),
+        reason=_reason(energy, law, dof, excluded, law_excluded, controller._perfect),
         controller=controller,
         predicted_state=xi,
         law_energy=law,
