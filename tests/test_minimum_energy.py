@@ -350,11 +350,23 @@ def _feasible_subspace(plant, T):
     return np.linalg.matrix_power(plant.A, d - 1) @ x0s
 
 
-@pytest.mark.parametrize("make", [_deficient_by_B, _deficient_by_C], ids=["B-deficient", "C-kernel"])
+def _tall():
+    """nu = 1 < ny = 2: rank CB = nu < ny, no degrees of freedom; d = 3."""
+    return random_plant(np.random.default_rng(12), 3, 1, 2, 3), None
+
+
+def _cb_zero():
+    """C B = 0 (rank 0): the input reaches the output one step late; every input is free."""
+    return Plant([[0.5, 1.0], [0.0, 0.3]], [[0.0], [1.0]], [[1.0, 0.0]], 1), None
+
+
+@pytest.mark.parametrize(
+    "make", [_deficient_by_B, _deficient_by_C, _tall, _cb_zero], ids=["B-deficient", "C-kernel", "tall", "CB=0"]
+)
 def test_outside_range_cb_the_regulable_states_are_the_feasible_ones_at_the_least_energy(make):
     plant, _ = make()
     M = plant.CB
-    assert np.linalg.matrix_rank(M) < np.linalg.matrix_rank(plant.C)
+    assert np.linalg.matrix_rank(M) < min(plant.ny, np.linalg.matrix_rank(plant.C))
     controller = MinimumEnergyControl(plant)
     V = controller.regulable_basis
     feasible = _feasible_subspace(plant, 30)
@@ -365,7 +377,7 @@ def test_outside_range_cb_the_regulable_states_are_the_feasible_ones_at_the_leas
         xi = V @ rng.standard_normal(V.shape[1])
         x0 = np.linalg.solve(np.linalg.matrix_power(plant.A, plant.delay - 1), xi)
         result = minimum_energy(plant, x0)
-        assert result.finite and "does not keep" in result.reason
+        assert result.finite and "can be kept only from a subspace" in result.reason
         E_T, residual = _stacked_minimum(plant, x0, None, HORIZON)
         assert residual <= 1e-10
         assert E_T == pytest.approx(result.energy, rel=LSTSQ_RTOL)
@@ -385,6 +397,15 @@ def test_with_free_inputs_along_ker_c_they_are_needed_to_regulate():
     assert np.abs(law.y[plant.delay :]).max() > 1e-6  # the Moore–Penrose law does not regulate perfectly here
     run = simulate(plant, controller, x0, 10)
     assert np.abs(run.y[plant.delay :]).max() <= 1e-12
+
+
+def test_the_docstring_example_runs():
+    import doctest
+
+    import perfect_control.core.minimum_energy as module
+
+    outcome = doctest.testmod(module)
+    assert outcome.attempted > 0 and outcome.failed == 0
 
 
 def test_the_result_is_frozen():

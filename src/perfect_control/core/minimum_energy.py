@@ -299,7 +299,11 @@ class MinimumEnergy:
     spectral_radius: float
 
 
-def _reason(energy: float, law: float, dof: int, excluded: np.ndarray, law_excluded: np.ndarray, perfect: bool) -> str:
+def _reason(
+    energy: float, law: float, dof: int, excluded: np.ndarray, law_excluded: np.ndarray, regulable: tuple | None
+) -> str:
+    """The sentence of :attr:`MinimumEnergy.reason`; ``regulable`` is ``(dim V*, n)`` when ``range(C A)`` is not
+    inside ``range(C B)``, else ``None``."""
     free = f"{dof} free input{'s' if dof != 1 else ''} in ker CB"
     if not np.isfinite(energy):
         free = (
@@ -311,10 +315,16 @@ def _reason(energy: float, law: float, dof: int, excluded: np.ndarray, law_exclu
             f"infinite: x(d-1) excites modes of the loop with |pole| {_poles_text(excluded)} >= 1 that the output "
             f"sees and {free}, so every input keeping y(k >= d) = 0 persists or grows."
         )
-    if not perfect:
+    if regulable is not None:
+        v, n = regulable
+        how = (
+            f"the {free} hold x(k+d-1) in it at this least energy"
+            if dof
+            else "the input keeping it there is unique (no degrees of freedom): the law's"
+        )
         return (
-            "range(C A) is not inside range(CB), so the Moore–Penrose law does not keep y(k >= d) = 0 here; this "
-            f"least energy uses the {free} to hold x(k+d-1) in the subspace from which it can be kept."
+            "range(C A) is not inside range(CB), so y(k >= d) = 0 can be kept only from a subspace of x(d-1) "
+            f"(dimension {v} of {n}) which this x(d-1) lies in; {how}."
         )
     if dof == 0:
         return "the perfect-regulating input is unique (rank CB = nu: no degrees of freedom): it is the law's."
@@ -404,7 +414,9 @@ def minimum_energy(plant: Plant, x0, u_history=None, tol: float | None = None) -
     return MinimumEnergy(
         energy=energy,
         finite=bool(np.isfinite(energy)),
-        reason=_reason(energy, law, dof, excluded, law_excluded, controller._perfect),
+        reason=_reason(
+            energy, law, dof, excluded, law_excluded, None if controller._perfect else (V.shape[1], plant.n)
+        ),
         controller=controller,
         predicted_state=xi,
         law_energy=law,
