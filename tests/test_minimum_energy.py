@@ -30,13 +30,14 @@ from perfect_control import (
 from perfect_control.core.random_plants import random_plant, theorem_plant
 
 #: Relative agreement of the energy with the stacked least-squares minimum over HORIZON steps, on loops with
-#: spectral radius below 0.85: the finite-horizon minimum approaches the infinite one from below at about
-#: rho^(2T) ~ 5e-12, far below this; the margin covers the rounding of lstsq on a ~320 x 240 system whose
-#: entries grow like the open loop (spectral radius up to 1.2, so up to 1.2^80 ~ 2e6).
-LSTSQ_RTOL = 1e-7
-HORIZON = 80
+#: spectral radius below 0.8: the finite-horizon minimum approaches the infinite one from below at about
+#: rho^(2T) <= 0.8^120 ~ 2.5e-12; lstsq on the ~180 x 240 system, whose entries grow like the open loop
+#: (spectral radius up to 1.2, so up to 1.2^60 ~ 6e4), carries up to ~1e-10 (seen: 1.1e-10 at worst, 1e-14
+#: typically). 1e-8 is above both.
+LSTSQ_RTOL = 1e-8
+HORIZON = 60
 #: Relative agreement of a rollout's sum ||u||^2 with the energy: the tail beyond ROLLOUT steps is below
-#: rho^(2 ROLLOUT) ~ 1e-50 for rho <= 0.75; this is rounding of 400 steps.
+#: rho^(2 ROLLOUT) ~ 1e-38 for rho <= 0.8; this is rounding of 400 steps (seen: 4e-15 at worst).
 ROLLOUT_RTOL = 1e-9
 ROLLOUT = 400
 #: The output is zero from k = d to rounding of the states and inputs (|x|, |u| up to ~10 here).
@@ -136,7 +137,7 @@ def test_the_energy_is_the_limit_of_the_stacked_least_squares_minimum(case):
     _, plant, x0, history = case
     result = minimum_energy(plant, x0, history)
     assert isinstance(result, MinimumEnergy) and result.finite
-    assert result.spectral_radius < 0.85  # the tolerance below assumes it
+    assert result.spectral_radius < 0.8  # the tolerance below assumes it
     E_T, residual = _stacked_minimum(plant, x0, history, HORIZON)
     assert residual <= 1e-10  # the constraint is met: perfect regulation is possible
     assert E_T <= result.energy * (1 + LSTSQ_RTOL)  # fewer constraints: never above the infinite horizon's
