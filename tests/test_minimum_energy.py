@@ -27,7 +27,7 @@ from perfect_control import (
     paper_example,
     simulate,
 )
-from perfect_control.core.random_plants import random_plant, theorem_plant
+from perfect_control.core.random_plants import random_plant, rank_deficient_plant, theorem_plant
 
 #: Relative agreement of the energy with the stacked least-squares minimum over HORIZON steps, on loops with
 #: spectral radius below 0.8: the finite-horizon minimum approaches the infinite one from below at about
@@ -429,3 +429,39 @@ def test_on_the_quadruple_tank_every_perfect_regulating_input_has_infinite_energ
     assert "1.067" in result.reason
     energies = [_stacked_minimum(tank, np.ones(tank.n), None, T)[0] for T in (40, 80)]
     assert energies[1] > 20 * energies[0]  # the stacked minimum grows with the horizon (seen: 0.091, 6.5)
+
+
+def _sweep_case(seed):
+    """A seeded random shape (n 2..5, nu 1..4, ny 1..4, d 1..3), every third with rank CB below min(nu, ny)."""
+    rng = np.random.default_rng(1000 + seed)
+    n, nu, ny, d = (int(v) for v in (rng.integers(2, 6), rng.integers(1, 5), rng.integers(1, 5), rng.integers(1, 4)))
+    if seed % 3 == 2 and min(n, nu, ny) > 1:
+        plant = rank_deficient_plant(rng, n, nu, ny, d)
+    else:
+        plant = random_plant(rng, n, nu, ny, d, spectral_radius=float(rng.uniform(0.5, 1.2)))
+    V = MinimumEnergyControl(plant).regulable_basis  # x(d-1) drawn where perfect regulation is possible
+    xi = V @ rng.standard_normal(V.shape[1])
+    return plant, np.linalg.solve(np.linalg.matrix_power(plant.A, d - 1), xi)
+
+
+#: The sweep's agreement with the stacked oracle. lstsq loses about cond(G) eps on these systems (seen: 7.6e-9
+#: on a plant with cond(CB) = 2.9e3, whose rollout agrees with the energy to 4e-16), so 1e-6; the truncation
+#: at T = 60 is below 0.8^120 ~ 2.5e-12 where it is asserted.
+SWEEP_RTOL = 1e-6
+
+
+def test_a_seeded_sweep_of_shapes_and_ranks_agrees_with_the_stacked_oracle():
+    compared, ranks_below = 0, 0
+    for seed in range(24):
+        plant, x0 = _sweep_case(seed)
+        result = minimum_energy(plant, x0)
+        E_T, residual = _stacked_minimum(plant, x0, None, HORIZON)
+        ranks_below += np.linalg.matrix_rank(plant.CB) < min(plant.nu, plant.ny)
+        if not result.finite:
+            continue
+        assert E_T <= result.energy * (1 + SWEEP_RTOL), seed  # the finite horizon asks less
+        if result.spectral_radius < 0.8:
+            assert residual <= 1e-10, seed
+            assert E_T == pytest.approx(result.energy, rel=SWEEP_RTOL), seed
+            compared += 1
+    assert compared >= 12 and ranks_below >= 5  # the sweep covers what it claims (seen: 14 and 6 of 24)
