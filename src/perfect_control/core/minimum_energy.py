@@ -239,9 +239,11 @@ class MinimumEnergyControl(PerfectControl):
         """``P`` with least energy ``xi^T P xi`` for every ``xi`` of finite energy, shape (n, n).
 
         ``P = V P_W V^T`` with ``V`` the basis of the stabilisable subspace
-        ``W`` (module docstring); outside it (and the unseen subspace) the
-        energy is infinite, or perfect regulation impossible, which ``P`` does
-        not show: use :func:`minimum_energy`.
+        ``W`` (module docstring), so ``P`` is zero on the states the output
+        never sees (their energy is zero). For a state outside ``W`` (infinite
+        energy) or outside ``V*`` (perfect regulation impossible) ``xi^T P
+        xi`` is only the value of its part inside: :func:`minimum_energy` tells
+        these cases apart.
         """
         V = self.regulable_basis @ self._reduction.basis
         return V @ self._reduction.cost @ V.T
@@ -274,7 +276,9 @@ class MinimumEnergy:
         A :class:`MinimumEnergyControl` whose closed loop, from this initial
         state and history, spends exactly ``energy`` (any perfect-regulating
         controller spends ``inf`` when ``finite`` is ``False``; this one still
-        regulates perfectly).
+        regulates perfectly). Outside ``range(C B)`` its loop across ``V*``
+        may be unstable, and then the rounding that leaves ``V*`` grows in a
+        long run.
     predicted_state:
         ``xi(0) = x(d-1)``, fixed by ``x0`` and the history.
     law_energy:
@@ -285,8 +289,10 @@ class MinimumEnergy:
     degrees_of_freedom:
         ``nu - rank CB``, the number of free inputs ``w``.
     spectral_radius:
-        Of the controller's loop on ``xi``, ``Phi_0 - B N K``. It can be 1 or
-        more with finite energy: modes the output never sees are left alone.
+        Of the controller's loop on ``xi``, ``Phi_0 - B N K``, on the whole
+        state space. It can be 1 or more with finite energy: modes the output
+        never sees are left alone, and the modes across ``V*`` are not the
+        controller's to choose.
     """
 
     energy: float
