@@ -23,7 +23,9 @@ from .core.inverses import (
 from .core.law import PerfectControl, control_zeros
 from .core.plant import Plant
 from .core.simulate import BatchTrajectory, Trajectory, simulate, simulate_batch
+from .core.stabilising_inverse import StabilisingInverse, stabilising_inverse
 from .core.steady_state import SteadyState, steady_state
+from .core.zero_placement import ZeroPlacement, place_control_zeros
 from .errors import (
     DimensionError,
     InfeasibleError,
@@ -33,6 +35,7 @@ from .errors import (
     PerfectControlError,
     RankConditionError,
     SolverError,
+    ZeroPlacementError,
 )
 from .io.plant_files import PlantFileError, PlantSpec, load_plant
 from .io.results import read_trajectory, write_trajectory
@@ -103,6 +106,10 @@ __all__ = [
     "sigma_inverse",
     "least_squares_inverse",
     "control_zeros",
+    "place_control_zeros",
+    "ZeroPlacement",
+    "stabilising_inverse",
+    "StabilisingInverse",
     "steady_state",
     "SteadyState",
     "load_plant",
@@ -121,6 +128,7 @@ __all__ = [
     "InvalidParameterError",
     "InvalidTypeError",
     "RankConditionError",
+    "ZeroPlacementError",
     "SolverError",
     "InfeasibleError",
     "__version__",

@@ -11,6 +11,7 @@ that already catches ``ValueError`` or ``TypeError`` keeps working::
     ├── InvalidParameterError (also ValueError) a setting outside its allowed range
     ├── InvalidTypeError    (also TypeError)   an object of the wrong kind
     ├── RankConditionError  (also ValueError)  an inverse that the rank of CB forbids
+    ├── ZeroPlacementError  (also ValueError)  control zeros no inverse of CB reaches
     └── SolverError         (also RuntimeError) a solver failed or was inaccurate
         └── InfeasibleError                     the constraints admit no solution
 
@@ -29,6 +30,7 @@ __all__ = [
     "InvalidParameterError",
     "InvalidTypeError",
     "RankConditionError",
+    "ZeroPlacementError",
     "SolverError",
     "InfeasibleError",
 ]
@@ -90,3 +92,7 @@ class SolverError(PerfectControlError, RuntimeError):
 
 class InfeasibleError(SolverError):
     """The constraints of an optimisation problem admit no solution."""
+
+
+class ZeroPlacementError(PerfectControlError, ValueError):
+    """The control zeros asked for cannot be reached by any inverse of ``C B`` (the message says why)."""
