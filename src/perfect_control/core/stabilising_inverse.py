@@ -36,11 +36,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from .._validation import read_only
+from ..errors import ZeroPlacementError
 from ._closed_loop import UNIT_CIRCLE_BAND, loop_tests
 from .inverses import cb_rank, check_inverse
 from .plant import Plant, as_plant
-from .zero_placement import ZeroStructure, _check_reached, _place_free, zero_structure
-from ..errors import ZeroPlacementError
+from .zero_placement import ZeroStructure, check_reached, place_free_part, zero_structure
 
 __all__ = ["StabilisingInverse", "stabilising_inverse"]
 
@@ -99,7 +99,9 @@ def _search(structure: ZeroStructure, ny: int) -> np.ndarray:
     for k in range(SEARCH_STARTS):
         w0 = np.zeros(p * ny) if k == 0 else scale * rng.standard_normal(p * ny)
         sol = minimize(
-            lambda w: _radius(F, G, H, w.reshape(p, ny)), w0, method="Nelder-Mead",
+            lambda w: _radius(F, G, H, w.reshape(p, ny)),
+            w0,
+            method="Nelder-Mead",
             options={"maxiter": SEARCH_MAXITER, "xatol": 1e-10, "fatol": 1e-12},
         )
         if sol.fun < best:
@@ -147,12 +149,10 @@ def stabilising_inverse(plant: Plant, tol: float | None = None) -> StabilisingIn
         how = f"no search: {structure.reason}; M^+ is as good as any inverse"
     else:
         targets = bound * np.arange(1, m + 1) / (m + 1)  # all at 0 (deadbeat) when the bound is 0
-        W_placed, placed = _place_free(structure, targets)
+        W_placed, placed = place_free_part(structure, targets)
         if W_placed is not None:
             try:
-                _check_reached(
-                    structure.F - structure.G @ W_placed @ structure.H, targets, placed
-                )
+                check_reached(structure.F - structure.G @ W_placed @ structure.H, targets, placed)
                 W, how = W_placed, f"placement of the {m} free zeros at {np.round(targets, 4).tolist()}: {placed}"
             except ZeroPlacementError:
                 W_placed = None

@@ -65,7 +65,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .._validation import as_real_array, read_only
+from .._validation import read_only
 from ..errors import InvalidTypeError, NonFiniteError, ZeroPlacementError
 from ._closed_loop import loop_matrix
 from .inverses import cb_rank, check_inverse, pinv
@@ -236,8 +236,16 @@ def zero_structure(plant: Plant, tol: float | None = None) -> ZeroStructure:
         method = "output feedback"
     reason = _fixed_reason(p, r, nu, ny, m, n, G)
     return ZeroStructure(
-        read_only(P), read_only(N), _frozen_complex(fixed), m, read_only(basis), read_only(F), read_only(Gm),
-        read_only(Hm), method, reason,
+        read_only(P),
+        read_only(N),
+        _frozen_complex(fixed),
+        m,
+        read_only(basis),
+        read_only(F),
+        read_only(Gm),
+        read_only(Hm),
+        method,
+        reason,
     )
 
 
@@ -259,11 +267,17 @@ def _fixed_reason(p: int, r: int, nu: int, ny: int, m: int, n: int, G: np.ndarra
 
 
 def _fmt(z: np.ndarray) -> str:
-    return "[" + ", ".join(f"{complex(v).real:.4g}{complex(v).imag:+.4g}j" if abs(complex(v).imag) > 0 else
-                           f"{complex(v).real:.4g}" for v in z) + "]"
+    return (
+        "["
+        + ", ".join(
+            f"{complex(v).real:.4g}{complex(v).imag:+.4g}j" if abs(complex(v).imag) > 0 else f"{complex(v).real:.4g}"
+            for v in z
+        )
+        + "]"
+    )
 
 
-def _as_zeros(zeros, n: int) -> np.ndarray:
+def _as_zeros(zeros) -> np.ndarray:
     try:
         z = np.asarray(zeros)
     except (TypeError, ValueError) as exc:
@@ -335,8 +349,13 @@ def _fit_char_poly(F, G, H, targets) -> np.ndarray | None:
     best = None
     for w0 in starts:
         sol = least_squares(
-            lambda w: _poly_residual(F, G, H, w.reshape(p, ny), target), w0,
-            method="lm" if m >= p * ny else "trf", xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=200 * (p * ny + 1),
+            lambda w: _poly_residual(F, G, H, w.reshape(p, ny), target),
+            w0,
+            method="lm" if m >= p * ny else "trf",
+            xtol=1e-15,
+            ftol=1e-15,
+            gtol=1e-15,
+            max_nfev=200 * (p * ny + 1),
         )
         W = sol.x.reshape(p, ny)
         err = np.abs(_poly_residual(F, G, H, W, target)).max(initial=0.0)
@@ -347,11 +366,11 @@ def _fit_char_poly(F, G, H, targets) -> np.ndarray | None:
     return None
 
 
-def _place_free(structure: ZeroStructure, targets: np.ndarray) -> tuple[np.ndarray | None, str]:
+def place_free_part(structure: ZeroStructure, targets: np.ndarray) -> tuple[np.ndarray | None, str]:
     """W placing ``eig(F - G W H)`` at ``targets`` (None if not found), and how it was done."""
     from scipy.signal import place_poles
 
-    F, G, H, m = structure.F, structure.G, structure.H, structure.free_dimension
+    F, G, H = structure.F, structure.G, structure.H
     p = G.shape[1]
     method = structure.method
     try:
@@ -423,30 +442,36 @@ def place_control_zeros(plant: Plant, zeros, tol: float | None = None) -> ZeroPl
     plant = as_plant(plant)
     structure = zero_structure(plant, tol)
     n = plant.n
-    z = _conjugate_closed(_as_zeros(zeros, n), "the requested zeros")
+    z = _conjugate_closed(_as_zeros(zeros), "the requested zeros")
     requested, targets = _split_requested(z, structure, n)
     if structure.free_dimension == 0:
         W = np.zeros((structure.kernel.shape[1], plant.ny))
         how = f"nothing to place: {structure.reason}"
     else:
-        W, how = _place_free(structure, targets)
+        W, how = place_free_part(structure, targets)
         if W is None:
             raise ZeroPlacementError(
                 f"no inverse found with the free control zeros at {_fmt(targets)}: placing {structure.free_dimension} "
-                f"zeros by static output feedback ({structure.reason}) did not reach them from {FIT_STARTS} seeded starts"
-                + (" (fewer degrees of freedom than zeros: generically unreachable)"
-                   if structure.kernel.shape[1] * plant.ny < structure.free_dimension else "")
+                f"zeros by static output feedback ({structure.reason}) did not reach them from {FIT_STARTS} "
+                "seeded starts"
+                + (
+                    " (fewer degrees of freedom than zeros: generically unreachable)"
+                    if structure.kernel.shape[1] * plant.ny < structure.free_dimension
+                    else ""
+                )
                 + ". Ask for other zeros, or use stabilising_inverse(plant) for the smallest spectral radius."
             )
     X = structure.inverse(W)
     decision = cb_rank(plant.C, plant.B, tol)
     check_inverse(plant.CB, X, decision.rank, decision.tolerance, what="the zero-placing inverse")
     Phi = loop_matrix(plant.A, plant.B, plant.C, X)
-    _check_reached(Phi, requested, how)
-    return ZeroPlacement(read_only(X), _frozen_complex(_eig(Phi)), _frozen_complex(requested), structure.fixed_zeros, how)
+    check_reached(Phi, requested, how)
+    return ZeroPlacement(
+        read_only(X), _frozen_complex(_eig(Phi)), _frozen_complex(requested), structure.fixed_zeros, how
+    )
 
 
-def _check_reached(Phi: np.ndarray, requested: np.ndarray, how: str) -> None:
+def check_reached(Phi: np.ndarray, requested: np.ndarray, how: str) -> None:
     """Refuse a placement whose characteristic polynomial is not the one asked for (to ``POLY_RTOL``)."""
     got, want = np.real(np.poly(Phi)), np.real(np.poly(requested))
     allowed = POLY_RTOL * (np.abs(want).sum() + max(1.0, _norm(Phi)) ** Phi.shape[0])
