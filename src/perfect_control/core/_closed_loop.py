@@ -62,7 +62,12 @@ _EPS = float(np.finfo(np.float64).eps)
 
 @dataclass(frozen=True)
 class LoopTests:
-    """The results of the closed-loop tests (see the module docstring)."""
+    """The results of the closed-loop tests (see the module docstring).
+
+    ``nilpotency_index`` is the smallest ``j >= 0`` with ``Phi^j T = 0`` (``None`` when the loop is not
+    nilpotent): the augmented closed loop is then zero from step ``d - 1 + j`` on
+    (:func:`deadbeat_steps`).
+    """
 
     output_deadbeat: bool
     state_deadbeat: bool
@@ -71,6 +76,7 @@ class LoopTests:
     computed_spectral_radius: float
     stable: bool
     stability: str
+    nilpotency_index: int | None = None
 
 
 def loop_matrix(A: np.ndarray, B: np.ndarray, C: np.ndarray, X: np.ndarray) -> np.ndarray:
@@ -117,18 +123,19 @@ def loop_tests(A: np.ndarray, B: np.ndarray, C: np.ndarray, X: np.ndarray, d: in
         scale = (1.0 + _norm(B) * _norm(X) * _norm(C)) * _norm(A)
         if not (np.isfinite(Phi).all() and np.isfinite(scale)):
             nan = float("nan")
-            return LoopTests(False, False, False, nan, nan, False, "unknown: the closed loop overflows")
+            return LoopTests(False, False, False, nan, nan, False, "unknown: the closed loop overflows", None)
         delta = max(n, B.shape[1], C.shape[0]) * _EPS * scale
         rho_s = max(_norm(Phi), delta)
         computed = float(np.abs(np.linalg.eigvals(Phi)).max()) if n else 0.0
     if rho_s == 0.0:  # Phi is exactly zero
-        return LoopTests(True, True, True, 0.0, computed, True, stability_sentence(0.0, computed, True))
+        index = 0 if d > 1 and _norm(_scaled_T(A, B, d)) == 0.0 else 1
+        return LoopTests(True, True, True, 0.0, computed, True, stability_sentence(0.0, computed, True), index)
     Ps, d_s = Phi / rho_s, delta / rho_s
     c = _norm(C)
     Cs = C / c if c > 0 else C
     P = _scaled_T(A, B, d)
     t = _norm(P)
-    zero = [False] * (n + 1)  # zero[j]: Phi^j T = 0
+    zero = [t == 0.0] + [False] * n  # zero[j]: Phi^j T = 0 (T = 0 only when B = 0 and A^(d-1) = 0)
     out_zero = True
     for j in range(1, n + 1):
         P = Ps @ P
@@ -139,6 +146,8 @@ def loop_tests(A: np.ndarray, B: np.ndarray, C: np.ndarray, X: np.ndarray, d: in
     nilpotent = state or zero[n]  # Phi T = 0 implies Phi^n T = 0; decided once, consistently
     rho = 0.0 if nilpotent else computed
     stable = rho < 1.0 - UNIT_CIRCLE_BAND
+    # ||Ps|| <= 1 and the threshold grows with j, so zero[j] is monotone: the first True is the index
+    index = (0 if zero[0] else 1 if state else next(j for j in range(1, n + 1) if zero[j])) if nilpotent else None
     return LoopTests(
         output_deadbeat=state or out_zero,
         state_deadbeat=state,
@@ -147,4 +156,21 @@ def loop_tests(A: np.ndarray, B: np.ndarray, C: np.ndarray, X: np.ndarray, d: in
         computed_spectral_radius=computed,
         stable=stable,
         stability=stability_sentence(rho, computed, nilpotent, state or out_zero),
+        nilpotency_index=index,
     )
+
+
+def deadbeat_steps(tests: LoopTests, d: int, n: int) -> int | None:
+    """The smallest m with ``(A_z - B_z K)^m = 0`` on ``z = [x; u(k-1); ...; u(k-d+1)]``, from the index of ``Phi``.
+
+    For ``m >= d`` the augmented state ``z(m)`` holds ``x(m) = Phi^(m-d+1) T z(0)`` and the inputs
+    ``u(j) = -X C A Phi^j T z(0)``, ``j = m-d+1..m-1``, so ``z(m) = 0`` for every ``z(0)`` iff
+    ``Phi^(m-d+1) T = 0``; for ``m < d - 1`` it still holds remembered inputs of before the start. Hence
+    ``m = d - 1 + j`` with ``j`` the nilpotency index of ``Phi`` on ``range T`` (``m >= 1``); ``n`` states
+    with ``j <= n``. Costs the ``n`` products of :func:`loop_tests`, not ``n + (d-1) nu`` powers of the
+    augmented matrix.
+    """
+    j = tests.nilpotency_index
+    if j is None or n == 0:
+        return None
+    return max(d - 1 + j, 1)

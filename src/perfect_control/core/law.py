@@ -23,7 +23,7 @@ import numpy as np
 
 from .._validation import restore_read_only
 from ..errors import InvalidParameterError, NonFiniteError
-from ._closed_loop import loop_matrix
+from ._closed_loop import deadbeat_steps, loop_matrix, loop_tests
 from ._step_inputs import StepInputBuffer
 from .inverses import cb_rank, law_inverse
 from .plant import Plant, as_plant
@@ -222,22 +222,23 @@ class PerfectControl:
         """
         return np.linalg.eigvals(self.closed_loop_matrix())
 
-    def deadbeat_steps(self, rtol: float = 1e-9) -> int | None:
+    def deadbeat_steps(self) -> int | None:
         """The smallest m with ``(A_z - B_z K)^m = 0``, or ``None`` if the loop is not nilpotent.
 
-        ``A_cl^m`` counts as zero when its norm is below ``rtol`` times
-        ``max(1, ||A_cl||)^m``. From step m on, the augmented state — state
-        and remembered inputs — is zero for every initial condition when
-        ``y_ref = 0``.
+        From step m on, the augmented state -- state and remembered inputs --
+        is zero for every initial condition when ``y_ref = 0``. Computed
+        exactly from the law's loop on ``xi(k) = x(k+d-1)``: ``m = d - 1 + j``
+        with ``j`` the smallest power with ``Phi^j T = 0``, ``Phi = (I - B X
+        C) A`` and ``T = [A^(d-1), A^(d-2) B, ..., B]``
+        (:func:`~perfect_control.core._closed_loop.deadbeat_steps`), each
+        ``= 0`` decided as :func:`~perfect_control.core.diagnosis.diagnose`
+        decides ``nilpotent`` (:mod:`~perfect_control.core._closed_loop`), so
+        the two agree. It costs ``n`` products of ``n x n`` and ``n x (n +
+        (d-1) nu)`` matrices, where powers of the augmented matrix cost
+        ``(n + (d-1) nu)^4``.
         """
-        Acl = self.closed_loop_matrix()
-        scale = max(1.0, float(np.linalg.norm(Acl, 2)))
-        P = np.eye(Acl.shape[0])
-        for m in range(1, Acl.shape[0] + 1):
-            P = P @ Acl
-            if np.linalg.norm(P, 2) <= rtol * scale**m:
-                return m
-        return None
+        p = self.plant
+        return deadbeat_steps(loop_tests(p.A, p.B, p.C, self.inverse, p.delay), p.delay, p.n)
 
     def __setstate__(self, state: dict) -> None:
         restore_read_only(self, state)  # the inverse and the gains stay read-only in a copy
