@@ -20,7 +20,7 @@ from perfect_control import (
     sigma_inverse,
     stabilising_inverse,
 )
-from perfect_control.core.inverses import check_inverse, cb_rank
+from perfect_control.core.inverses import cb_rank, check_inverse
 from perfect_control.core.random_plants import random_plant, theorem_plant
 from perfect_control.core.zero_placement import zero_structure
 from perfect_control.errors import InvalidTypeError, NonFiniteError
