@@ -284,3 +284,36 @@ def test_deadbeat_steps_at_a_long_delay_is_the_delay_under_theorem_2():
     assert law.deadbeat_steps() == 6 == _brute_force_deadbeat_steps(law)
     Acl = law.closed_loop_matrix()
     assert np.abs(np.linalg.matrix_power(Acl, 5)).max() > 1e-3  # not zero one step before
+
+
+def _matched(a, b, atol):
+    """Every value of a matched to a distinct value of b within atol."""
+    rest = list(b)
+    for z in a:
+        gaps = [abs(z - w) for w in rest]
+        assert gaps and min(gaps) <= atol, (z, rest)
+        rest.pop(int(np.argmin(gaps)))
+    return True
+
+
+def test_the_cli_diagnoses_a_long_delay_with_the_exact_step_count_and_poles(tmp_path, capsys):
+    import json
+
+    from perfect_control.cli.main import main
+
+    p, _ = paper_example("C")
+    path = tmp_path / "c300.json"
+    path.write_text(json.dumps({"A": p.A.tolist(), "B": p.B.tolist(), "C": p.C.tolist(), "delay": 300}))
+    assert main(["diagnose", str(path), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["deadbeat_steps"] == 300 and len(doc["closed_loop_poles"]) == p.n + 299 * p.nu
+    # a non-nilpotent loop: the poles printed are those of the augmented closed-loop matrix (numpy eig)
+    plant = random_plant(rng_for(52), 3, 2, 2, delay=3, spectral_radius=1.2)
+    path = tmp_path / "r.json"
+    path.write_text(json.dumps({"A": plant.A.tolist(), "B": plant.B.tolist(), "C": plant.C.tolist(), "delay": 3}))
+    assert main(["diagnose", str(path), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    poles = np.array([complex(re, im) for re, im in doc["closed_loop_poles"]])
+    augmented = np.linalg.eigvals(PerfectControl(plant).closed_loop_matrix())
+    # zero poles of the augmented matrix's Jordan blocks are computed with a spread of ~eps^(1/size): 1e-4 here
+    assert doc["deadbeat_steps"] is None and _matched(poles, augmented, 1e-4)

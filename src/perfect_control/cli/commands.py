@@ -191,13 +191,18 @@ def cmd_diagnose(args) -> int:
 
     import numpy as np
 
-    from ..core.law import PerfectControl
+    from ..core.law import PerfectControl, control_zeros
 
     spec = _load(args)
     plant = spec.plant
     diag = plant.diagnose(tol=args.tol)
     law = PerfectControl(plant, tol=args.tol)
-    poles = law.closed_loop_poles()
+    # the augmented loop's poles are the n control zeros and (d-1) nu exact zeros (core/_closed_loop.py): an
+    # eigenvalue solver on the (n + (d-1) nu)-square matrix costs ~10 s at d = 300 and spreads the zeros of its
+    # shift register to |p| ~ eps^(1/size) (0.89 there)
+    poles = np.concatenate(
+        [control_zeros(plant, law.inverse, tol=args.tol), np.zeros((plant.delay - 1) * plant.nu, dtype=complex)]
+    )
     steps = law.deadbeat_steps()
     if args.json:
         doc = {
