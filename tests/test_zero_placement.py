@@ -317,3 +317,35 @@ def test_the_cli_diagnoses_a_long_delay_with_the_exact_step_count_and_poles(tmp_
     augmented = np.linalg.eigvals(PerfectControl(plant).closed_loop_matrix())
     # zero poles of the augmented matrix's Jordan blocks are computed with a spread of ~eps^(1/size): 1e-4 here
     assert doc["deadbeat_steps"] is None and _matched(poles, augmented, 1e-4)
+
+
+@pytest.mark.parametrize("n,nu,ny,rank_C,seed", [(3, 4, 3, 2, 2), (5, 4, 4, 2, 3)])
+def test_a_rank_deficient_cb_places_its_zeros_with_a_least_squares_inverse(n, nu, ny, rank_C, seed):
+    """rank C B = rank C < ny: X = M^+ + N W with N spanning ker M is a least-squares inverse (M X M = M, M X
+    symmetric, the same projector M X = M M^+ for every W), and W moves the zeros C Phi = 0 no longer pins."""
+    plant = random_plant(np.random.default_rng(seed), n, nu, ny, delay=2, rank_C=rank_C, spectral_radius=1.3)
+    M = plant.CB
+    assert np.linalg.matrix_rank(M) == rank_C < ny
+    m = zero_structure(plant).free_dimension
+    wanted = np.array([0.1, 0.3, 0.5][:m])
+    result = place_control_zeros(plant, wanted)
+    X = result.inverse
+    scale = max(1.0, np.linalg.norm(M, 2) * np.linalg.norm(X, 2))
+    assert np.linalg.norm(M @ X @ M - M, 2) <= IDENTITY_RTOL * scale * np.linalg.norm(M, 2)
+    assert np.linalg.norm(M @ X - M @ np.linalg.pinv(M), 2) <= IDENTITY_RTOL * scale
+    got = np.linalg.eigvals(_phi(plant, X))
+    big = got[np.abs(got) > 1e-6]
+    np.testing.assert_allclose(np.sort_complex(big), np.sort_complex(wanted), atol=EIG_ATOL)
+    assert plant.diagnose(inverse=X).stable
+
+
+def test_output_feedback_with_too_few_degrees_of_freedom_says_so():
+    plant = random_plant(rng_for(6, 3, 1, 53), 6, 3, 1, delay=2)
+    structure = zero_structure(plant)
+    assert structure.method == "output feedback" and structure.free_dimension == 5  # p ny = 2 for 5 zeros
+    with pytest.raises(ZeroPlacementError, match="generically unreachable"):
+        place_control_zeros(plant, [0.1, 0.2, 0.3, 0.4, 0.5])
+    # the zeros an inverse does reach are reachable, of course: those of a random H-inverse
+    X = h_inverse(plant.CB, rng_for(54).standard_normal((2, 1)))
+    reached = place_control_zeros(plant, np.linalg.eigvals(_phi(plant, X)))
+    np.testing.assert_allclose(_eig(_phi(plant, reached.inverse)), _eig(_phi(plant, X)), atol=1e-6)

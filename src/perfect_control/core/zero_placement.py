@@ -212,7 +212,7 @@ def zero_structure(plant: Plant, tol: float | None = None) -> ZeroStructure:
     decision = cb_rank(C, B, tol)
     M, r = plant.CB, decision.rank
     P = pinv(M, decision.tolerance)
-    _, _, Vt = np.linalg.svd(M, full_matrices=True) if M.size else (None, None, np.eye(nu))
+    _, _, Vt = np.linalg.svd(M, full_matrices=True)
     N = Vt[r:, :].T  # ker M at the decided rank
     p = N.shape[1]
     Phi0 = loop_matrix(A, B, C, P)
@@ -380,12 +380,12 @@ def place_free_part(structure: ZeroStructure, targets: np.ndarray) -> tuple[np.n
         if method == "output injection":
             L = place_poles(F.T, H.T, targets).gain_matrix.T  # F - L H
             return np.linalg.pinv(G) @ L, "output injection on the free part (scipy.signal.place_poles)"
-    except ValueError:  # repeated zeros beyond rank of G (or H): fit the characteristic polynomial instead
-        pass
+    except ValueError as exc:  # e.g. zeros repeated beyond the rank of G (or H): fit the characteristic polynomial
+        refused = f"; {method} by place_poles refused them ({exc})"
+    else:
+        refused = ""
     W = _fit_char_poly(F, G, H, targets)
-    how = f"characteristic polynomial of the free part fitted ({FIT_STARTS} seeded starts)" + (
-        "" if method == "output feedback" else f"; {method} by place_poles refused zeros repeated beyond rank"
-    )
+    how = f"characteristic polynomial of the free part fitted ({FIT_STARTS} seeded starts)" + refused
     return (None if W is None else W.reshape(p, -1)), how
 
 
@@ -450,13 +450,17 @@ def place_control_zeros(plant: Plant, zeros, tol: float | None = None) -> ZeroPl
     else:
         W, how = place_free_part(structure, targets)
         if W is None:
+            a, b = (
+                np.linalg.matrix_rank(V, tol=STRUCTURE_RTOL * max(_norm(V), 1e-300)) for V in (structure.G, structure.H)
+            )
             raise ZeroPlacementError(
                 f"no inverse found with the free control zeros at {_fmt(targets)}: placing {structure.free_dimension} "
                 f"zeros by static output feedback ({structure.reason}) did not reach them from {FIT_STARTS} "
-                "seeded starts"
+                f"seeded starts; the gain acts through {a} input and {b} output directions of the free part, "
+                f"{a * b} degrees of freedom"
                 + (
-                    " (fewer degrees of freedom than zeros: generically unreachable)"
-                    if structure.kernel.shape[1] * plant.ny < structure.free_dimension
+                    " -- fewer than the zeros to place: generically unreachable"
+                    if a * b < structure.free_dimension
                     else ""
                 )
                 + ". Ask for other zeros, or use stabilising_inverse(plant) for the smallest spectral radius."
