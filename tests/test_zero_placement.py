@@ -349,3 +349,24 @@ def test_output_feedback_with_too_few_degrees_of_freedom_says_so():
     X = h_inverse(plant.CB, rng_for(54).standard_normal((2, 1)))
     reached = place_control_zeros(plant, np.linalg.eigvals(_phi(plant, X)))
     np.testing.assert_allclose(_eig(_phi(plant, reached.inverse)), _eig(_phi(plant, X)), atol=1e-6)
+
+
+@pytest.mark.parametrize("n,nu,ny,seed", [(4, 3, 3, 3), (5, 4, 3, 4), (3, 3, 3, 5)])
+def test_when_ker_cb_is_ker_b_no_zero_moves(n, nu, ny, seed):
+    """rank B = rank C B (the family puts the deficiency into B): B N = 0 up to rounding, every least-squares
+    inverse gives the same loop, and the structure says so instead of treating rounding as a direction."""
+    from perfect_control import least_squares_inverse
+    from perfect_control.core.random_plants import rank_deficient_plant
+
+    plant = rank_deficient_plant(np.random.default_rng(seed), n, nu, ny, delay=2)
+    structure = zero_structure(plant)
+    assert structure.free_dimension == 0 and "B N = 0" in structure.reason
+    mp = _eig(_phi(plant, np.linalg.pinv(plant.CB)))
+    for k in range(3):
+        X = least_squares_inverse(plant.CB, rng_for(seed, k).standard_normal((nu, ny)))
+        np.testing.assert_allclose(_eig(_phi(plant, X)), mp, atol=1e-9)
+    np.testing.assert_allclose(np.sort_complex(structure.fixed_zeros), mp, atol=1e-9)
+    with pytest.raises(ZeroPlacementError, match="B N = 0"):
+        place_control_zeros(plant, np.zeros(n))
+    best = stabilising_inverse(plant)
+    assert "no search" in best.method and abs(best.spectral_radius - np.abs(mp).max()) <= 1e-9

@@ -217,6 +217,11 @@ def zero_structure(plant: Plant, tol: float | None = None) -> ZeroStructure:
     p = N.shape[1]
     Phi0 = loop_matrix(A, B, C, P)
     G, H = B @ N, C @ A
+    # B N and C A below the structure threshold of their data are rounding (ker C B = ker B: B N = 0 structurally)
+    if _norm(G) <= STRUCTURE_RTOL * _norm(B):
+        G = np.zeros_like(G)
+    if _norm(H) <= STRUCTURE_RTOL * _norm(C) * _norm(A):
+        H = np.zeros_like(H)
     Vc = _krylov_basis(Phi0, G)
     Vo_in_c = _krylov_basis((Vc.T @ Phi0 @ Vc).T, (H @ Vc).T) if Vc.shape[1] else Vc[:0, :0]
     basis = Vc @ Vo_in_c
