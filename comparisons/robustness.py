@@ -85,6 +85,7 @@ from perfect_control.analysis.mismatch import (
     steady_output,
 )
 from perfect_control.analysis.verdicts import Check, check_table, exit_code
+from perfect_control.core.examples import quadruple_tank
 from perfect_control.core.inverses import numerical_rank
 from perfect_control.core.random_plants import theorem_plant
 from perfect_control.errors import PerfectControlError
@@ -116,11 +117,6 @@ BURN_IN = 50
 RMS_STEPS = 40
 Y_REF = 1.0
 
-QUADRUPLE_TANK = dict(
-    num=[[[1.5], [2.5]], [[2.5], [1.6]]],
-    den=[[[63, 1], [2457, 102, 1]], [[5096, 147, 1], [91, 1]]],
-    dt=5.0,
-)
 
 
 @dataclass(frozen=True)
@@ -209,7 +205,7 @@ def cases() -> list[Case]:
     out = [Case(f"paper-{n.lower()}", *paper_example(n)) for n in "ABC"]
     wide = theorem_plant(np.random.default_rng(2), 2, 3, 2, delay=2)
     out.append(Case("wide n=ny=2<nu=3", Plant(wide.A, wide.B, wide.C, 2, name="wide"), np.array([1.0, -1.0])))
-    tank = Plant.from_transfer_function(**QUADRUPLE_TANK, name="quadruple-tank-nmp")
+    tank = quadruple_tank()
     out.append(Case("quadruple tank (NMP)", tank, np.random.default_rng(3).standard_normal(tank.n)))
     return out
 

@@ -7,13 +7,9 @@ import pytest
 import scipy.linalg
 
 from perfect_control import PerfectControl, Plant, paper_example
+from perfect_control.core.examples import quadruple_tank
 from perfect_control.errors import DimensionError, RankConditionError
 
-QT_NMP = dict(
-    num=[[[1.5], [2.5]], [[2.5], [1.6]]],
-    den=[[[63, 1], [2457, 102, 1]], [[5096, 147, 1], [91, 1]]],
-    dt=5.0,
-)
 EX_A = np.array([[0.4, -0.3], [0.2, -0.2]])
 EX_C = np.array([[0.1, -0.5], [0.1, -1.0], [0.4, 0.7]])
 ROW = np.array([0.5, -0.3, 0.8])
@@ -66,7 +62,7 @@ def test_the_papers_examples_are_deadbeat_in_every_sense(name):
 
 
 def test_the_quadruple_tank_at_its_non_minimum_phase_point_is_unstable_at_its_transmission_zero():
-    plant = Plant.from_transfer_function(**QT_NMP)
+    plant = quadruple_tank()
     diag = plant.diagnose()
     assert not diag.stable and not diag.nilpotent and not diag.state_deadbeat
     assert diag.output_deadbeat  # rank CB = ny: y = y_ref from k = d, the state grows behind it
@@ -82,7 +78,7 @@ def test_the_quadruple_tank_at_its_non_minimum_phase_point_is_unstable_at_its_tr
     np.testing.assert_allclose(diag.spectral_radius, np.abs(PerfectControl(plant).closed_loop_poles()).max(), 1e-12)
     assert diag.stability.startswith(
         "unstable: spectral radius 1.067 > 1, the error grows by about 1.067 per step; "
-        "a stabilising inverse or MPC may help"
+        "C B has no kernel, so no other inverse exists to move the pole; MPC (which gives up exact tracking) may help"
     )
     assert "unstable: spectral radius 1.067 > 1" in str(diag)
     # a rollout grows as rho^k, while the output stays at zero
@@ -195,9 +191,54 @@ def test_the_cli_says_unstable_with_the_growth_factor(tmp_path, capsys):
     assert main(["diagnose", str(path)]) == 0
     out = capsys.readouterr().out
     assert "unstable: spectral radius 1.067 > 1, the error grows by about 1.067 per step" in out
-    assert "a stabilising inverse or MPC may help" in out
+    assert "no other inverse exists to move the pole; MPC (which gives up exact tracking) may help" in out
     assert main(["diagnose", str(path), "--json"]) == 0
     import json
 
     doc = json.loads(capsys.readouterr().out)
     assert doc["stable"] is False and doc["output_deadbeat"] is True and 1.066 < doc["spectral_radius"] < 1.068
+
+
+def test_an_unstable_loop_with_free_inputs_points_to_a_stabilising_inverse():
+    """nu = 2, rank CB = 1: one free input, and M^+ leaves a control zero at 1.25 (numpy eig)."""
+    plant = Plant([[2.0, 0.0], [0.0, 0.5]], np.eye(2), [[1.0, 1.0]], delay=2)
+    X = np.linalg.pinv(plant.C @ plant.B)
+    rho = np.abs(np.linalg.eigvals((np.eye(2) - plant.B @ X @ plant.C) @ plant.A)).max()
+    diag = plant.diagnose()
+    assert abs(diag.spectral_radius - rho) <= 1e-12 and rho > 1
+    assert "unstable: spectral radius 1.25 > 1" in diag.stability
+    assert "a stabilising inverse or MPC may help" in diag.stability
+
+
+def test_the_built_in_quadruple_tank_is_the_transfer_function_file():
+    from perfect_control.cli.main import main
+    from perfect_control.io.plant_files import load_plant
+
+    spec = load_plant("quadruple-tank")
+    data = dict(
+        num=[[[1.5], [2.5]], [[2.5], [1.6]]], den=[[[63, 1], [2457, 102, 1]], [[5096, 147, 1], [91, 1]]], dt=5.0
+    )  # Johansson (2000), P+
+    direct = Plant.from_transfer_function(**data)
+    for a, b in ((spec.plant.A, direct.A), (spec.plant.B, direct.B), (spec.plant.C, direct.C)):
+        np.testing.assert_array_equal(a, b)
+    assert spec.plant.dt == 5.0 and not spec.x0.any()
+    assert main(["diagnose", "quadruple-tank"]) == 0
+
+
+def test_the_tanks_zeros_are_johanssons():
+    """Johansson (2000) reports the continuous zeros 0.013 and -0.057 at P+, -0.060 and -0.018 at P-.
+
+    Sampling by ZOH at dt maps a zero z to about exp(z dt) for small z dt (the
+    sampling zeros of a relative-degree-1 pair are exact poles of the loop only at 0).
+    """
+    for point, expected in (("non-minimum-phase", (0.013, -0.057)), ("minimum-phase", (-0.060, -0.018))):
+        plant = quadruple_tank(point)
+        n = plant.n
+        P = np.block([[plant.A, plant.B], [plant.C, np.zeros((2, 2))]])
+        E = np.zeros_like(P)
+        E[:n, :n] = np.eye(n)
+        zeros = scipy.linalg.eig(P, E, right=False)
+        zeros = np.sort(zeros[np.abs(zeros) < 1e8].real)[::-1]  # the pencil's infinite zeros may come out as ~1e16
+        # 2-digit data and the approximate map exp(z dt): 5e-3 (the computed 0.917 is z = -0.0173 against -0.018)
+        np.testing.assert_allclose(zeros, np.exp(5.0 * np.sort(expected)[::-1]), atol=5e-3)
+        assert plant.diagnose().stable == (point == "minimum-phase")

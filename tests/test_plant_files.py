@@ -36,8 +36,8 @@ def _write(tmp_path, name: str, text: str):
     return path
 
 
-def test_builtin_names_are_the_paper_examples():
-    assert BUILTIN_PLANTS == ("paper-a", "paper-b", "paper-c")
+def test_builtin_names_are_the_paper_examples_and_the_quadruple_tanks():
+    assert BUILTIN_PLANTS == ("paper-a", "paper-b", "paper-c", "quadruple-tank", "quadruple-tank-mp")
     for key, name in zip(PAPER_EXAMPLES, BUILTIN_PLANTS):
         spec = load_plant(name.upper())  # names are case-insensitive
         plant, x0 = paper_example(key)

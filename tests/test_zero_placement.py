@@ -20,6 +20,7 @@ from perfect_control import (
     sigma_inverse,
     stabilising_inverse,
 )
+from perfect_control.core.examples import quadruple_tank
 from perfect_control.core.inverses import cb_rank, check_inverse
 from perfect_control.core.random_plants import random_plant, theorem_plant
 from perfect_control.core.zero_placement import zero_structure
@@ -32,12 +33,6 @@ EIG_ATOL = 1e-8
 IDENTITY_RTOL = 1e-10
 #: A zero of a plant computed twice (two pencils, or a pencil and a loop matrix): simple zeros of random plants.
 ZERO_ATOL = 1e-7
-
-QT_NMP = dict(
-    num=[[[1.5], [2.5]], [[2.5], [1.6]]],
-    den=[[[63, 1], [2457, 102, 1]], [[5096, 147, 1], [91, 1]]],
-    dt=5.0,
-)
 
 
 def _eig(M):
@@ -206,7 +201,7 @@ def test_stabilising_inverse_on_a_seeded_wide_family(n, nu, ny):
 
 
 def test_the_quadruple_tank_has_no_freedom_and_keeps_its_radius():
-    plant = Plant.from_transfer_function(**QT_NMP)
+    plant = quadruple_tank()
     best = stabilising_inverse(plant)
     assert not best.stable and 1.0672 < best.spectral_radius < 1.0674
     assert abs(best.lower_bound - best.spectral_radius) <= 1e-9

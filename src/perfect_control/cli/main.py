@@ -9,8 +9,8 @@ Subcommands::
     perfect-control compare PLANT --controllers law,qp:osqp,mpc:20 --steps K
     perfect-control reproduce-paper --out DIR      the paper's Figures 1-6 and a summary
 
-PLANT is a built-in name (``paper-a``, ``paper-b``, ``paper-c``) or a TOML /
-JSON plant file (:mod:`perfect_control.io.plant_files`).
+PLANT is a built-in name (``paper-a``, ``paper-b``, ``paper-c``, ``quadruple-tank``,
+``quadruple-tank-mp``) or a TOML / JSON plant file (:mod:`perfect_control.io.plant_files`).
 
 Exit codes: 0 success, 1 a disagreement or solver failure found, 2 bad input
 (a bad plant file, option or output path: one line on stderr, no traceback

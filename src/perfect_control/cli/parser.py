@@ -50,7 +50,8 @@ NUMBER_OPTIONS = frozenset({"--steps", "--eps", "--R", "--R-delta", "--tol", "--
 
 
 _PLANT_HELP = (
-    "a built-in plant (paper-a, paper-b, paper-c) or a plant file: .toml / .json with A, B, C and the paper's "
+    "a built-in plant (paper-a, paper-b, paper-c, quadruple-tank, quadruple-tank-mp) or a plant file: "
+    ".toml / .json with A, B, C and the paper's "
     "delay = d or MATLAB's input_delay = m (samples; d = m + 1; one per input for per-channel dead times), "
     "dt (the sample time: a t column, seconds in figures), continuous = true (A, B, C continuous time, "
     "sampled by zero-order hold at dt, input_delay then in the unit of dt), or num, den, io_delay (a "

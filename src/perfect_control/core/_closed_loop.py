@@ -100,8 +100,16 @@ def _scaled_T(A: np.ndarray, B: np.ndarray, d: int) -> np.ndarray:
     return np.hstack([np.linalg.matrix_power(As, d - 1), *blocks]) if d > 1 else np.eye(A.shape[0])
 
 
-def stability_sentence(rho: float, computed: float, nilpotent: bool, output_deadbeat: bool = False) -> str:
-    """The verdict in words, with the growth factor when the loop is unstable."""
+def stability_sentence(
+    rho: float, computed: float, nilpotent: bool, output_deadbeat: bool = False, free_inputs: int | None = None
+) -> str:
+    """The verdict in words, with the growth factor when the loop is unstable and what may help.
+
+    ``free_inputs`` is ``nu - rank C B``, the degrees of freedom of the
+    inverse (``None``: not known). With none, ``M^+`` is the only
+    least-squares inverse, so no other inverse can move a pole; the sentence
+    says so instead of pointing to one.
+    """
     if nilpotent:
         return f"deadbeat: all poles at 0 (computed values ~{computed:.0e} are rounding of zero poles)"
     if abs(rho - 1.0) <= UNIT_CIRCLE_BAND:
@@ -109,14 +117,24 @@ def stability_sentence(rho: float, computed: float, nilpotent: bool, output_dead
     if rho > 1.0:
         return (
             f"unstable: spectral radius {rho:.4g} > 1, the error grows by about {rho:.4g} per step; "
-            "a stabilising inverse or MPC may help"
+            + (
+                "C B has no kernel, so no other inverse exists to move the pole; MPC (which gives up exact "
+                "tracking) may help"
+                if free_inputs == 0
+                else "a stabilising inverse or MPC may help"
+            )
             + ("; the output is at its reference from k = d while the state and input grow" if output_deadbeat else "")
         )
     return f"stable (spectral radius {rho:.3g})"
 
 
-def loop_tests(A: np.ndarray, B: np.ndarray, C: np.ndarray, X: np.ndarray, d: int) -> LoopTests:
-    """Decide the closed-loop properties of the law with inverse ``X`` (module docstring)."""
+def loop_tests(
+    A: np.ndarray, B: np.ndarray, C: np.ndarray, X: np.ndarray, d: int, free_inputs: int | None = None
+) -> LoopTests:
+    """Decide the closed-loop properties of the law with inverse ``X`` (module docstring).
+
+    ``free_inputs`` (``nu - rank C B``) only shapes the stability sentence.
+    """
     n = A.shape[0]
     with np.errstate(over="ignore", invalid="ignore"):
         Phi = loop_matrix(A, B, C, X)
@@ -155,7 +173,7 @@ def loop_tests(A: np.ndarray, B: np.ndarray, C: np.ndarray, X: np.ndarray, d: in
         spectral_radius=rho,
         computed_spectral_radius=computed,
         stable=stable,
-        stability=stability_sentence(rho, computed, nilpotent, state or out_zero),
+        stability=stability_sentence(rho, computed, nilpotent, state or out_zero, free_inputs),
         nilpotency_index=index,
     )
 

@@ -270,7 +270,7 @@ def diagnose(plant: Plant, tol: float | None = None, inverse="pinv") -> Diagnosi
     projector.setflags(write=False)
     if not (isinstance(inverse, str) and inverse == "pinv"):
         X = law_inverse(M, inverse, decision.tolerance, rank_CB)
-    loop = loop_tests(plant.A, plant.B, plant.C, X, plant.delay)
+    loop = loop_tests(plant.A, plant.B, plant.C, X, plant.delay, plant.nu - rank_CB)
     return Diagnosis(
         n=n,
         nu=plant.nu,

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from .._validation import as_real_array, as_vector
-from ..core.examples import PAPER_EXAMPLES, paper_example
+from ..core.examples import PAPER_EXAMPLES, paper_example, quadruple_tank
 from ..core.plant import Plant
 from ..errors import PerfectControlError
 from .model_files import ARRAY_SUFFIXES, MODEL_KEYS, FieldProblem, is_model_data, plant_from_fields, read_array_file
@@ -52,8 +52,10 @@ __all__ = [
     "plant_to_json",
 ]
 
+#: The built-in quadruple tanks (ZOH at 5 s) and their operating points; they start at the operating point, x0 = 0.
+_TANKS = {"quadruple-tank": "non-minimum-phase", "quadruple-tank-mp": "minimum-phase"}
 #: Built-in plant names accepted wherever a plant file is.
-BUILTIN_PLANTS: tuple[str, ...] = tuple(f"paper-{name.lower()}" for name in PAPER_EXAMPLES)
+BUILTIN_PLANTS: tuple[str, ...] = tuple(f"paper-{name.lower()}" for name in PAPER_EXAMPLES) + tuple(_TANKS)
 
 _REQUIRED = ("A", "B", "C", "delay")
 #: Bound keys and the size they are measured against.
@@ -117,7 +119,7 @@ class PlantSpec:
 
 # ---------------------------------------------------------------- reading
 def load_plant(name_or_path: str | Path) -> PlantSpec:
-    """A built-in plant (``paper-a``, ``paper-b``, ``paper-c``) or a plant file.
+    """A built-in plant (``paper-a``, ``paper-b``, ``paper-c``, ``quadruple-tank(-mp)``) or a plant file.
 
     An existing file wins over a built-in name of the same spelling.
 
@@ -132,7 +134,8 @@ def load_plant(name_or_path: str | Path) -> PlantSpec:
         return read_plant_file(path)
     key = text.strip().lower()
     if key in BUILTIN_PLANTS:
-        plant, x0 = paper_example(key)
+        plant, x0 = (quadruple_tank(_TANKS[key]), None) if key in _TANKS else paper_example(key)
+        x0 = np.zeros(plant.n) if x0 is None else x0
         x0.setflags(write=False)
         return PlantSpec(plant=plant, x0=x0, source=key)
     if path.is_dir():
@@ -337,8 +340,10 @@ def _vector(path: Path, key: str, value: Any, size_name: str, size: int, bound: 
         i = int(np.flatnonzero(out == wrong)[0])
         absent = "-inf" if wrong > 0 else "inf"
         raise PlantFileError(
-            path, key, f"entry {i} is {'+inf' if wrong > 0 else '-inf'}, which no value can satisfy; "
-            f"for no bound write {absent} or leave {key} out"
+            path,
+            key,
+            f"entry {i} is {'+inf' if wrong > 0 else '-inf'}, which no value can satisfy; "
+            f"for no bound write {absent} or leave {key} out",
         )
     out.setflags(write=False)
     return out
