@@ -39,6 +39,7 @@ def plant_file(tmp_path_factory) -> Path:
         ("input_constraints", ["--steps", "6"]),
         ("qp_vs_analytic", ["--solvers", "osqp", "--quick"]),
         ("robustness", ["--quick"]),
+        ("inverses", ["--steps", "20"]),
     ],
 )
 def test_each_comparison_runs_on_a_plant_file(name, options, plant_file, tmp_path, capsys):
@@ -50,7 +51,7 @@ def test_each_comparison_runs_on_a_plant_file(name, options, plant_file, tmp_pat
     assert any(tmp_path.glob("*.csv"))
 
 
-@pytest.mark.parametrize("name", ["mpc_horizon", "input_constraints", "qp_vs_analytic", "robustness"])
+@pytest.mark.parametrize("name", ["mpc_horizon", "input_constraints", "qp_vs_analytic", "robustness", "inverses"])
 def test_a_bad_plant_file_is_bad_input(name, tmp_path, capsys):
     bad = tmp_path / "bad.toml"
     bad.write_text("A = [[1.0]]\n")
@@ -88,3 +89,23 @@ def test_robustness_quick_run_checks_its_closed_forms(tmp_path, capsys):
     ):
         assert row in out, row
     assert {p.name for p in tmp_path.iterdir()} >= {"robustness.csv", "robustness.md", "robustness.png"}
+
+
+def test_inverses_run_checks_every_kind_of_claim(tmp_path, capsys):
+    """The default study passes its checks; they include each independent computation on each kind of plant."""
+    code = _program("inverses").main(["--out", str(tmp_path)])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    for row in (
+        "paper B / least energy",  # Theorem 2: the law's energy, ||B^+ A x(d-1)||^2
+        "Theorem 2: = ||B^+ A x(d-1)||^2 = the law's",
+        "quadruple tank (NMP) / stabilising X",
+        "C B square and invertible: the law's radius",
+        "stable where no inverse is",
+        "wide (4,3,2), M^+ unstable / zero-placing X",
+        "eig((I - B X C) A) (numpy) = fixed + placed",
+        "rollout energy (655 steps) = minimum_energy(...).energy",
+        "spends at least the least energy",
+    ):
+        assert row in out, row
+    assert {p.name for p in tmp_path.iterdir()} >= {"inverses.csv", "inverses.md", "inverses.png"}
