@@ -35,6 +35,7 @@ from perfect_control.solvers.silence import silenced
 __all__ = [
     "osqp_settings",
     "BareOSQP",
+    "BareOSQPLexicographic",
     "SolveQPAfresh",
     "CvxpyMinNorm",
     "CvxpyMPC",
@@ -91,7 +92,8 @@ class BareOSQP:
     rows, row_map:
         The entries of ``[q; l; u]`` that depend on ``theta`` and their map.
     theta_parts:
-        ``"one-step"`` or ``"mpc"``: how ``theta`` is stacked from the arguments.
+        ``"one-step"``, ``"mpc"`` or ``"vector"`` (``theta`` is the first argument): how ``theta`` is
+        stacked from the arguments.
     nu:
         The inputs ``u(k)`` are the first ``nu`` entries of the QP's variable.
     horizon, ny:
@@ -128,6 +130,7 @@ class BareOSQP:
         self.jq, self.jl, self.ju = (np.flatnonzero(s) for s in (sel_q, sel_l, sel_u))
         self.theta_parts = theta_parts
         self.zero_ref = np.zeros(horizon * ny)
+        self.zero_u = np.zeros(nu)
         self.nz = nz
         self.solver = osqp.OSQP()
         self.solver.setup(sp.triu(P, format="csc"), self.q, sp.csc_matrix(A), self.l, self.u, **self.settings)
@@ -140,8 +143,13 @@ class BareOSQP:
     def _theta(self, x, u_past, y_ref) -> np.ndarray:
         if self.theta_parts == "one-step":
             return np.concatenate((x, u_past.reshape(-1), y_ref))
+        if self.theta_parts == "vector":  # theta given as it is (stage 2 of the lexicographic one-step QP: u*)
+            return x
         ref = self.zero_ref if y_ref is None else np.broadcast_to(y_ref, (len(self.zero_ref) // len(y_ref), len(y_ref)))
-        return np.concatenate((x, u_past.reshape(-1), np.reshape(ref, -1), u_past[0]))
+        # u(k-1) enters through R_delta only; with d = 1 it is the package's remembered input, which the
+        # benchmarks' R_delta = 0 leaves without effect (zeros here).
+        last = u_past[0] if len(u_past) else self.zero_u
+        return np.concatenate((x, u_past.reshape(-1), np.reshape(ref, -1), last))
 
     def control(self, x, u_past, y_ref=None):
         v = self.row_map @ self._theta(x, u_past, y_ref)
@@ -167,6 +175,26 @@ class BareOSQP:
         self.iterations += res.info.iter
         self.solves += 1
         return res.x[: self.nu]
+
+
+class BareOSQPLexicographic:
+    """The bounded one-step QP as two bare OSQP loops: least squares over the box, then the smallest input.
+
+    Stage 2's parameter is the stage-1 input moved into the box, as the package does.
+    """
+
+    def __init__(self, problem, settings: dict | None = None) -> None:
+        s1, s2 = problem.stages
+        nu = problem.M.shape[1]
+        self.lo, self.hi = problem.u_min, problem.u_max
+        self.stages = [
+            BareOSQP(s.problem.P, s.problem.A, *one_step_affine(s), parts, nu, settings=settings)
+            for s, parts in ((s1, "one-step"), (s2, "vector"))
+        ]
+
+    def control(self, x, u_past, y_ref=None):
+        u_star = np.clip(self.stages[0].control(x, u_past, y_ref), self.lo, self.hi)
+        return np.clip(self.stages[1].control(u_star, None), self.lo, self.hi)
 
 
 def one_step_affine(stage) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

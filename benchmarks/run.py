@@ -50,6 +50,7 @@ from pathlib import Path
 import harness
 import numpy as np
 import peers
+import speed_grid
 from harness import Case, CaseResult, Row, Setup, Target
 
 import perfect_control as pc
@@ -827,19 +828,25 @@ INTRO = [
 #: A section of the report written by hand (measured explanations of missed targets, each with its date and
 #: commit): when the report is rewritten, the section of the file being replaced is carried over unchanged.
 KEPT_SECTION = "## Known causes of missed targets"
+#: Sections carried over when the report is rewritten: the hand-written one and the speed grid's
+#: (``--speed-grid`` writes only its own section; a full run keeps the last one).
+KEPT_SECTIONS = (KEPT_SECTION, speed_grid.SECTION)
 
 
 def kept_section(path: Path) -> list[str]:
-    """The lines of the hand-written :data:`KEPT_SECTION` of the report at ``path``; none if it has none."""
+    """The lines of the :data:`KEPT_SECTIONS` of the report at ``path``, in that order; none if it has none."""
     try:
         lines = path.read_text(encoding="utf-8").splitlines()
     except OSError:
         return []
-    if KEPT_SECTION not in lines:
-        return []
-    start = lines.index(KEPT_SECTION)
-    end = next((i for i in range(start + 1, len(lines)) if lines[i].startswith("## ")), len(lines))
-    return lines[start:end]
+    kept: list[str] = []
+    for heading in KEPT_SECTIONS:
+        if heading not in lines:
+            continue
+        start = lines.index(heading)
+        end = next((i for i in range(start + 1, len(lines)) if lines[i].startswith("## ")), len(lines))
+        kept += lines[start:end]
+    return kept
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -855,7 +862,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only", action="append", default=[], help="run cases whose title contains this (repeatable)")
     parser.add_argument("--rounds", type=int, default=None, help="interleaved rounds per case (default 15, quick 2)")
     parser.add_argument("--no-profile", action="store_true", help="do not profile rows that miss a target")
+    parser.add_argument(
+        "--speed-grid",
+        action="store_true",
+        help="run only the speed grid against a raw DAQP loop (issue 17, benchmarks/speed_grid.py) and write its "
+        "section into --out, keeping the rest of that file",
+    )
     args = parser.parse_args(argv)
+    if args.speed_grid:
+        return speed_grid.main(args.quick, args.out, args.rounds, harness.machine_info())
 
     rounds = args.rounds or (2 if args.quick else 15)
     min_block = 2e-3 if args.quick else 0.05
