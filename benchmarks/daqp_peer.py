@@ -47,8 +47,10 @@ DAQP_PROX_SETTINGS = {"eta_prox": 1e-12}
 
 
 def _daqp():
-    import daqp
-
+    try:
+        import daqp
+    except ImportError as exc:
+        raise ImportError(f"the raw DAQP peers need daqp (pip install daqp): {exc}") from None
     return daqp
 
 
@@ -76,7 +78,7 @@ def condense(A, B, N):
 class RawDaqpMPC:
     """The condensed MPC in one ``daqp.Model``: Hessian factorised once, ``f`` updated per step."""
 
-    def __init__(self, A, B, C, d, N, r, bound, settings=None):
+    def __init__(self, A, B, C, d, N, r, bound, settings=None, cold=False):
         daqp = _daqp()
         nu = B.shape[1]
         self.nu, self.N = nu, N
@@ -93,17 +95,25 @@ class RawDaqpMPC:
         if exitflag < 0:
             raise RuntimeError(f"daqp setup failed (exitflag {exitflag})")
         self.model.settings = dict(DAQP_SETTINGS, **(settings or {}))
+        # cold=True: every solve starts from the empty working set (``sense`` passed with the update);
+        # for information beside the warm start, which can take more iterations when the disturbance moves far.
+        self.cold = np.zeros(N * nu, np.int32) if cold else None
         self.iterations = 0
+        self.solves = 0
 
     def control(self, x, u_past, y_ref=None):
         f = self.F @ np.concatenate((x, np.reshape(u_past, -1)))
         if y_ref is not None:
             f -= self.Fr @ y_ref
-        self.model.update(f=f)
+        if self.cold is None:
+            self.model.update(f=f)
+        else:
+            self.model.update(f=f, sense=self.cold)
         z, _, exitflag, info = self.model.solve()
         if exitflag < 1:
             raise RuntimeError(f"daqp: exitflag {exitflag}")
         self.iterations += info["iterations"]
+        self.solves += 1
         return z[: self.nu]
 
 

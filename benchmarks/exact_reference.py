@@ -72,7 +72,10 @@ class ExactBoxMPC:
         self.certificate = 0.0
 
     def solve(self, f):
-        import quadprog
+        try:
+            import quadprog
+        except ImportError as exc:
+            raise ImportError(f"the speed grid's reference needs quadprog (pip install quadprog): {exc}") from None
 
         z = quadprog.solve_qp(self.H, -f, self.Cq, self.bq, 0)[0]
         b = self.bound
@@ -137,7 +140,9 @@ class ExactOneStep:
         else:  # u = u* + K w, K an orthonormal basis of ker M: min 1/2 ||u* + K w||^2 over the box, feasible at w = 0
             K = self.Nk
             Cq = np.hstack([K.T, -K.T])
-            bq = np.concatenate([-b - u_star, -b + u_star])
+            # w = 0 is feasible; the rows of the components u* has at a bound are tight there, and quadprog can
+            # call such a degenerate set inconsistent: 1e-13 b of room makes w = 0 strictly feasible (then clipped)
+            bq = np.concatenate([-b - u_star, -b + u_star]) - 1e-13 * max(1.0, b)
             w = quadprog.solve_qp(np.eye(K.shape[1]), -(K.T @ u_star), Cq, bq, 0)[0]
             u = np.clip(u_star + K @ w, -b, b)
         self.first_active.append(bool((np.abs(u) >= b * (1 - 1e-9)).any()))

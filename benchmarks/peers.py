@@ -192,6 +192,14 @@ class BareOSQPLexicographic:
             for s, parts in ((s1, "one-step"), (s2, "vector"))
         ]
 
+    @property
+    def iterations(self) -> int:
+        return sum(s.iterations for s in self.stages)
+
+    @property
+    def solves(self) -> int:
+        return sum(s.solves for s in self.stages)
+
     def control(self, x, u_past, y_ref=None):
         u_star = np.clip(self.stages[0].control(x, u_past, y_ref), self.lo, self.hi)
         return np.clip(self.stages[1].control(u_star, None), self.lo, self.hi)

@@ -88,7 +88,7 @@ def recorded_inputs(plant, traj):
     d, nu = plant.delay, plant.nu
     allu = np.vstack([traj.u_history[::-1], traj.u])
     return [
-        (np.array(traj.x[k]), np.ascontiguousarray(allu[k : k + d - 1][::-1]).reshape(d - 1, nu))
+        (np.array(traj.x[k]), np.ascontiguousarray(allu[k : k + d - 1][::-1]).reshape(d - 1, nu), None)
         for k in range(len(traj.u))
     ]
 
@@ -148,11 +148,13 @@ class CellResult:
     seconds: float = 0.0
 
 
-def _run_rows(plant, builders, inputs, ref_u, simulate_kw, tol, rounds, row_budget, log):
-    """Build, first call, closed loop (agreement) and interleaved best-of-k timing of every row."""
-    import perfect_control as pc
+def _run_rows(builders, inputs, ref_u, own_run, tol, rounds, row_budget, log):
+    """Build, first call, own run (agreement) and interleaved best-of-k timing of every row.
 
-    results, live = {}, {}
+    ``inputs``: the ``(x, u_past, y_ref)`` arguments replayed for timing; ``own_run(ctrl) -> u`` (steps, nu):
+    the row's own run on a fresh controller, compared with ``ref_u``.
+    """
+    results, live, allowed = {}, {}, {}
     for name, build in builders:
         res = RowResult(name, tolerance=tol)
         results[name] = res
@@ -160,31 +162,35 @@ def _run_rows(plant, builders, inputs, ref_u, simulate_kw, tol, rounds, row_budg
             t0 = time.perf_counter()
             ctrl = build()
             res.construction = time.perf_counter() - t0
-            x, up = inputs[0]
             t0 = time.perf_counter()
-            ctrl.control(x, up, simulate_kw.get("y_ref_at", lambda k: None)(0))
+            ctrl.control(*inputs[0])
             res.first_call = time.perf_counter() - t0
-            if res.first_call * len(inputs) * (rounds + 1) > row_budget:
+            if res.first_call * len(inputs) * 2 > row_budget:  # its closed loop and one round would not fit
                 res.status, res.note = "skipped", f"too slow for the budget (first call {res.first_call:.2g} s)"
                 log(f"    {name}: skipped ({res.note})")
                 continue
-            traj = pc.simulate(plant, build(), np.zeros(plant.n), len(inputs), y_ref=simulate_kw.get("y_ref"),
-                               disturbance=simulate_kw["w"])  # fmt: skip
-            res.max_du = float(np.max(np.abs(traj.u - ref_u)))
+            t0 = time.perf_counter()
+            own_u = own_run(build())
+            loop = time.perf_counter() - t0
+            res.max_du = float(np.max(np.abs(own_u - ref_u)))
             live[name] = ctrl
+            allowed[name] = max(1, min(rounds, int((row_budget - loop) / max(loop, 1e-9))))
+            if allowed[name] < rounds:
+                res.note = f"{allowed[name]} of {rounds} rounds (budget)"
             log(f"    {name}: built {res.construction:.3g} s, max|du| {res.max_du:.1e}")
         except Exception as exc:  # a row that cannot run says why; the run goes on
             res.status, res.note = "error", f"{type(exc).__name__}: {str(exc)[:160]}"
             log(f"    {name}: ERROR {res.note}")
-    refs = simulate_kw.get("y_ref_at", lambda k: None)
     names = list(live)
     for r in range(rounds):
         for name in names[r % max(len(names), 1) :] + names[: r % max(len(names), 1)]:
+            if r >= allowed[name]:
+                continue
             ctrl, times = live[name], []
             try:
-                for k, (x, up) in enumerate(inputs):
+                for args in inputs:
                     t0 = time.perf_counter()
-                    ctrl.control(x, up, refs(k))
+                    ctrl.control(*args)
                     times.append(time.perf_counter() - t0)
             except Exception as exc:
                 results[name].status, results[name].note = "error", f"{type(exc).__name__}: {str(exc)[:160]}"
@@ -192,9 +198,13 @@ def _run_rows(plant, builders, inputs, ref_u, simulate_kw, tol, rounds, row_budg
                 names.remove(name)
                 continue
             results[name].medians.append(float(np.median(times)))
-    for res in results.values():
+    for name, res in results.items():
         if res.medians:
             res.step = min(res.medians)
+        ctrl = live.get(name)
+        if getattr(ctrl, "solves", 0):  # the hand-written peers count their solver's iterations
+            its = f"mean {ctrl.iterations / ctrl.solves:.1f} iterations per solve"
+            res.note = f"{res.note}; {its}" if res.note else its
     return results
 
 
@@ -228,12 +238,16 @@ def mpc_cell(label, plant, N, steps, rounds, row_budget, log) -> CellResult:
 
     builders = [
         ("raw DAQP", lambda: RawDaqpMPC(A, B, C, d, N, R_WEIGHT, bound)),
+        ("raw DAQP, cold working set", lambda: RawDaqpMPC(A, B, C, d, N, R_WEIGHT, bound, cold=True)),
         ("bare OSQP sparse", bare_osqp),
         ("MPC default", lambda: MPC(plant, N, **kw)),
         ('MPC solver="qpsolvers:daqp"', lambda: MPC(plant, N, solver="qpsolvers:daqp", **kw)),
     ]
     log(f"  MPC {label}, N = {N}: bound {bound:.3g}, active in {np.mean(ref.first_active):.0%} of {steps} steps")
-    rows = _run_rows(plant, builders, inputs, traj.u, {"w": w}, _scale_tol("mpc", traj.u), rounds, row_budget, log)
+    def own_run(ctrl):
+        return pc.simulate(plant, ctrl, np.zeros(plant.n), steps, disturbance=w).u
+
+    rows = _run_rows(builders, inputs, traj.u, own_run, _scale_tol("mpc", traj.u), rounds, row_budget, log)
     try:
         rows["MPC default"].note = f"formulation {MPC(plant, N, **kw).formulation!r}" + (
             f"; {rows['MPC default'].note}" if rows["MPC default"].note else ""
@@ -244,25 +258,44 @@ def mpc_cell(label, plant, N, steps, rounds, row_budget, log) -> CellResult:
                       time.perf_counter() - start)  # fmt: skip
 
 
+def one_step_arguments(plant, count: int, seed: int):
+    """Seeded independent arguments ``(x, u_past, y_ref)``, all entries N(0, 1).
+
+    Not a closed loop: the one-step law inverts the plant, and on plants with zeros outside the unit disc
+    (most random ones) its loop diverges; independent arguments keep every call a problem of the same size.
+    """
+    rng = np.random.default_rng(seed)
+    return [
+        (rng.standard_normal(plant.n), rng.standard_normal((plant.delay - 1, plant.nu)), rng.standard_normal(plant.ny))
+        for _ in range(count)
+    ]
+
+
 def one_step_cell(label, plant, bounded, steps, rounds, row_budget, log) -> CellResult:
     import peers
 
-    import perfect_control as pc
     from perfect_control.qp.one_step import OneStepQP
     from perfect_control.qp.one_step_problem import build_one_step_qp
 
     start = time.perf_counter()
     A, B, C, d = plant.A, plant.B, plant.C, plant.delay
-    rng = np.random.default_rng(5)
-    y_ref = rng.standard_normal((steps + d + 1, plant.ny))
-    w = 0.1 * rng.standard_normal((steps, plant.n))
+    inputs = one_step_arguments(plant, steps, seed=5)
+
+    def own_run(ctrl):
+        return np.array([ctrl.control(*args) for args in inputs])
+
     bound = None
-    if bounded:
-        bound = calibrate_bound(plant, lambda b: ExactOneStep(A, B, C, d, b), steps, w, y_ref)
+    if bounded:  # the box is at 40 % of the spread of the unbounded inputs, then adjusted
+        free = np.max(np.abs(own_run(ExactOneStep(A, B, C, d))), axis=1)
+        bound = float(np.quantile(free, 0.4))
+        for _ in range(8):
+            u = own_run(ExactOneStep(A, B, C, d, bound))
+            share = float(np.mean(np.max(np.abs(u), axis=1) >= bound * (1 - 1e-9)))
+            if ACTIVE_SHARE[0] + 0.03 <= share <= ACTIVE_SHARE[1] - 0.03:
+                break
+            bound *= 1.25 if share > ACTIVE_SHARE[1] - 0.03 else 0.8
     ref = ExactOneStep(A, B, C, d, bound)
-    traj = pc.simulate(plant, ref, np.zeros(plant.n), steps, y_ref=y_ref, disturbance=w)
-    inputs = recorded_inputs(plant, traj)
-    at = lambda k: y_ref[min(k + d, len(y_ref) - 1)]  # noqa: E731 - the reference the closed loop gave step k
+    ref_u = own_run(ref)
     box = {} if bound is None else dict(u_min=-bound, u_max=bound)
 
     def bare_osqp():
@@ -281,8 +314,7 @@ def one_step_cell(label, plant, bounded, steps, rounds, row_budget, log) -> Cell
     kind = "one-step bounded" if bounded else "one-step"
     share = float(np.mean(ref.first_active)) if bounded else math.nan
     log(f"  {kind} {label}" + (f": bound {bound:.3g}, active in {share:.0%}" if bounded else ""))
-    rows = _run_rows(plant, builders, inputs, traj.u, {"w": w, "y_ref": y_ref, "y_ref_at": at},
-                     _scale_tol(kind, traj.u), rounds, row_budget, log)  # fmt: skip
+    rows = _run_rows(builders, inputs, ref_u, own_run, _scale_tol(kind, ref_u), rounds, row_budget, log)
     return CellResult(kind, label, 1, math.nan if bound is None else bound, share, steps, rows, 0.0,
                       time.perf_counter() - start)  # fmt: skip
 
@@ -372,14 +404,16 @@ def run_grid(quick: bool, rounds: int | None = None, log=print) -> tuple[list[Ce
     cells: list[CellResult] = []
     for label, plant in grid_plants(quick):
         big = plant.n * plant.nu >= 300
-        steps = 6 if quick else (20 if big else 40)
-        budget = 4.0 if quick else 150.0
+        steps = 6 if quick else (20 if big else 30)
+        budget = 4.0 if quick else 90.0
         for N in horizons:
             # the largest condensed QPs (N nu >= 1000 inputs) get shorter episodes: the exact reference is dense
             n_steps = steps if quick or N * plant.nu < 1000 else 10
             cells.append(mpc_cell(label, plant, N, n_steps, rounds, budget, log))
+            log(f"    ({cells[-1].seconds:.0f} s)")
         for bounded in (False, True):
             cells.append(one_step_cell(label, plant, bounded, 6 if quick else 60, rounds, budget, log))
+            log(f"    ({cells[-1].seconds:.0f} s)")
     return cells, construction_in_subprocesses(quick, log)
 
 
@@ -519,15 +553,25 @@ def report_lines(cells: list[CellResult], probes: list[dict], info: dict[str, st
 
 
 def failures(cells: list[CellResult]) -> list[str]:
-    """Rows that fail the run: a disagreement beyond tolerance (bare OSQP: reported only), a required row's crash."""
+    """Rows that fail the run.
+
+    A row that runs and disagrees with the reference beyond its tolerance (the bare OSQP loops, which have
+    no accuracy checks, are reported only), a crash of the raw DAQP peer where the package's default
+    succeeds, and a crash of the package's default where the raw DAQP peer succeeds. A cell where both
+    crash is reported (a problem no one here solves), not failed.
+    """
     bad = []
     for c in cells:
+        pkg = c.rows.get(PACKAGE_MPC if c.kind == "mpc" else PACKAGE_QP)
+        raw = c.rows.get(RAW)
         for r in c.rows.values():
             where = f"{c.kind} {c.plant} N={c.N}: {r.name}"
             if r.status == "ok" and not r.agrees and r.name != BARE[c.kind]:
                 bad.append(f"{where}: max |du| {r.max_du:.2e} > {r.tolerance:.0e}")
             elif r.status == "error" and r.name in REQUIRED:
-                bad.append(f"{where}: {r.note}")
+                other = raw if r is pkg else pkg
+                if other is not None and other.status == "ok":
+                    bad.append(f"{where}: {r.note}")
     return bad
 
 
