@@ -522,11 +522,11 @@ def report_lines(cells: list[CellResult], probes: list[dict], info: dict[str, st
             raw, pkg = c.rows.get(RAW), c.rows.get(PACKAGE_QP)
             osq = c.rows.get('OneStepQP solver="osqp"')
             rows.append((c.plant, "—" if kind == "one-step" else f"{c.bound:.3g} ({c.share:.0%})",
-                         *(_t(c.rows[n].step) if n in c.rows and c.rows[n].status == "ok" else "—"
+                         *(_t(c.rows[n].step) if c.rows[n].status == "ok" else c.rows[n].status
                            for n in (RAW, BARE[kind], PACKAGE_QP, 'OneStepQP solver="osqp"')),
                          _x(_ratio(pkg, raw)), _x(_ratio(pkg, _best_peer(c))), _x(_ratio(osq, c.rows.get(BARE[kind]))),
-                         ", ".join(f"{n}: {r.max_du:.0e}" + ("" if r.agrees else " **FAIL**")
-                                   for n, r in c.rows.items() if r.status == "ok"),
+                         "; ".join(f"{n}: {r.max_du:.0e}" + ("" if r.agrees else " **FAIL**") if r.status == "ok"
+                                   else f"{n}: {r.status} ({r.note[:90]})" for n, r in c.rows.items()),
                          f"{next(iter(c.rows.values())).tolerance:.0e}"))  # fmt: skip
         lines += _table(("plant", "bound (active)", "raw DAQP", "bare OSQP", "OneStepQP default",
                          'OneStepQP "osqp"', "default / raw DAQP", "default / min(peers) (target ≤ 1.5x)",
