@@ -587,10 +587,11 @@ def write_section(path: Path, lines: list[str]) -> None:
         new = old[:start] + lines + old[end:]
     else:
         new = old + ([""] if old and old[-1].strip() else []) + lines
+    from perfect_control.io.atomic import atomic_write
+
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text("\n".join(new).rstrip("\n") + "\n", encoding="utf-8")
-    tmp.replace(path)
+    with atomic_write(path) as fh:  # an interrupted run leaves the last report
+        fh.write("\n".join(new).rstrip("\n") + "\n")
 
 
 def main(quick: bool, out: Path, rounds: int | None, info: dict[str, str], log=print) -> int:
