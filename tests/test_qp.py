@@ -265,3 +265,29 @@ def test_a_horizon_one_model_is_accepted_as_the_data_source():
     model = PredictionModel(plant, horizon=1)
     pr = build_one_step_qp(model, "min-norm")
     np.testing.assert_array_equal(pr.M, model.Gamma)
+
+
+def test_a_full_column_rank_cb_with_bounds_is_one_stage_and_matches_the_lexicographic_answer():
+    """rank M = nu: M'M > 0, so the bounded least-squares minimiser is unique and stage 2 is that point.
+
+    Oracle: scipy's bounded least squares (``lsq_linear``), which solves ``min ||M u - r||`` over the box.
+    """
+    from scipy.optimize import lsq_linear
+
+    from perfect_control import OneStepQP
+    from perfect_control.core.random_plants import random_plant
+
+    plant = random_plant(np.random.default_rng(501), 6, 3, 4, delay=1)  # nu = 3 < ny = 4, rank CB = 3
+    assert np.linalg.matrix_rank(plant.CB) == plant.nu
+    for formulation in ("min-norm", "normal-equations"):
+        pr = build_one_step_qp(plant, formulation, u_min=-0.2, u_max=0.2)
+        assert len(pr.stages) == 1 and not pr.lexicographic
+        np.testing.assert_allclose(pr.stages[0].problem.P.toarray(), pr.M.T @ pr.M, atol=TOL["data"])
+    qp = OneStepQP(plant, u_min=-0.2, u_max=0.2, solver="osqp")
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        x, y_ref = rng.standard_normal(plant.n), rng.standard_normal(plant.ny)
+        u = qp.control(x, None, y_ref)
+        exact = lsq_linear(plant.CB, y_ref - plant.free_response(x), bounds=(-0.2, 0.2), tol=1e-14).x
+        np.testing.assert_allclose(u, exact, atol=1e-7)  # the exact QP's tolerance
+        assert len(qp.last_records) == 1

@@ -55,6 +55,12 @@ With bounds the minimum-norm problem is lexicographic (two QPs per step):
 2. ``min 1/2 ||u||^2`` over the box subject to ``G u = G u*`` (``"min-norm"``)
    or ``M^T M u = M^T M u*`` (``"normal-equations"``).
 
+When ``rank M = nu`` (``M`` of full column rank) ``M^T M`` is positive
+definite, ``u*`` is the unique minimiser, and stage 2's feasible set is the
+single point ``u*``: the step is stage 1 alone. (Posing stage 2 anyway asks a
+solver for the one point of a set of empty interior, which ADMM can report as
+infeasible: seen with OSQP on a plant with ``nu = ny = 10``.)
+
 Stage 2's parameter is ``u*`` itself. ``"tikhonov"`` and ``"least-squares"``
 stay single QPs with the box added.
 """
@@ -151,7 +157,7 @@ class OneStepProblem:
 
     @property
     def lexicographic(self) -> bool:
-        """Whether a step solves two QPs (best residual, then minimum norm)."""
+        """Whether a step solves two QPs (best residual, then minimum norm); not when ``rank M = nu``."""
         return len(self.stages) == 2
 
     @property
@@ -184,7 +190,8 @@ class OneStepProblem:
         the QP's rows at the answer (the stage's ``primal_residual``):
 
         - ``"min-norm"``: 0 (``G``, ``F^+`` from the SVD, backward stable as
-          the law's ``M^+``); with bounds the stage-1 least-squares term below;
+          the law's ``M^+``); with bounds the stage-1 least-squares term below
+          (alone, for ``"normal-equations"`` too, when ``rank M = nu``);
         - ``"normal-equations"``: ``(sqrt(nu) violation + g (s1^2 ||u|| +
           s1 ||r||)) / s_r^2`` plus ``||(I - G'G) u||``, the part of ``u`` in
           ``ker M`` (the law has none; dependent rows formed in floating
@@ -217,8 +224,8 @@ class OneStepProblem:
             return self.eps * u_norm / (sr * sr) + formation / lam + 0.0 * violation
         if f == "least-squares":
             return formation / (sr * sr) + 0.0 * violation
-        stage1 = formation / (sr * sr) if self.lexicographic else 0.0  # the bounded least-squares stage
-        if f == "min-norm":
+        stage1 = formation / (sr * sr) if self.bounded else 0.0  # the bounded least-squares stage
+        if f == "min-norm" or (self.bounded and not self.lexicographic):  # (rank M = nu: stage 1 alone)
             return stage1 + 0.0 * violation
         kernel = float(np.linalg.norm(u - self.G.T @ (self.G @ u))) if s.size < nu else 0.0
         return stage1 + (np.sqrt(nu) * violation + formation) / (sr * sr) + kernel
@@ -334,7 +341,9 @@ def build_one_step_qp(
         stages = (least_squares(MtM),)
     else:
         E = G if formulation == "min-norm" else MtM
-        if bounded:  # lexicographic: stage 2's right-hand side is E u*
+        if bounded and G.shape[0] == nu:  # rank M = nu: the bounded least-squares minimiser is unique
+            stages = (least_squares(MtM),)
+        elif bounded:  # lexicographic: stage 2's right-hand side is E u*
             stages = (least_squares(MtM), min_norm(E, E))
         elif formulation == "min-norm":  # G u = F^+ r = F^+ W p
             stages = (min_norm(E, least_squares_left_inverse(F) @ W if F.shape[1] else np.zeros((0, n_p))),)
