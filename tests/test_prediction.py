@@ -195,3 +195,46 @@ def test_bad_inputs_are_refused():
         model.free_response(x0, np.zeros((2, plant.nu)))
     with pytest.raises(PerfectControlError):
         PredictionModel("not a plant")  # type: ignore[arg-type]
+
+
+# Larger plants for the blocked construction of Phi, H, Gamma (longer horizons, every delay case).
+LARGE_CASES = [(12, 4, 3, 1, 25), (20, 6, 5, 3, 30), (8, 3, 6, 4, 40)]
+
+
+def _casadi_horizon_jacobians(model: PredictionModel):
+    """The old route, kept as the oracle: the symbolic Jacobian of the whole rolled-out CasADi graph."""
+    import casadi as ca
+
+    f = model.function
+    x, up, U = f.mx_in()
+    (y,) = f.call([x, up, U])
+    jac = ca.Function("oracle", [x, up, U], [ca.jacobian(y, x), ca.jacobian(y, up), ca.jacobian(y, U)])
+    zeros = [np.zeros(s.numel()) for s in (x, up, U)]
+    return [np.array(ca.DM(m).full()).reshape(y.numel(), s.numel()) for m, s in zip(jac(*zeros), (x, up, U))]
+
+
+@pytest.mark.parametrize("n, nu, ny, d, N", LARGE_CASES)
+def test_blocked_matrices_match_casadi_horizon_jacobian_and_rollout(n, nu, ny, d, N):
+    """The blocked numpy stacking against the CasADi Jacobian of the whole horizon, the CasADi rollout
+    (``predict``) on random inputs, and a brute-force rollout of the plant."""
+    plant = random_plant(np.random.default_rng([33, n, d]), n, nu, ny, d, spectral_radius=0.95)
+    model = PredictionModel(plant, horizon=N)
+    for mine, oracle in zip((model.Phi, model.H, model.Gamma), _casadi_horizon_jacobians(model)):
+        assert mine.shape == oracle.shape
+        np.testing.assert_allclose(mine, oracle, rtol=0, atol=TOL["matrices"] * max(1.0, np.abs(oracle).max(initial=0.0)))
+    for seed in range(3):
+        x, u_past, U = _case(plant, N, 100 + seed)
+        y_matrices = (model.Phi @ x + model.H @ u_past.reshape(-1) + model.Gamma @ U.reshape(-1)).reshape(N, ny)
+        y_rollout = _rollout(plant, x, u_past, U)
+        scale = max(1.0, np.abs(y_rollout).max())
+        np.testing.assert_allclose(model.predict(x, u_past, U), y_matrices, rtol=0, atol=TOL["rollout"] * scale)
+        np.testing.assert_allclose(y_matrices, y_rollout, rtol=0, atol=TOL["rollout"] * scale)
+
+
+def test_step_matrices_are_the_plant_matrices():
+    """The one-step Jacobians of the CasADi model are A, B, C exactly (the step is linear)."""
+    plant = random_plant(np.random.default_rng(34), 5, 2, 3, 2)
+    A, B, C = PredictionModel(plant, horizon=3).step_matrices
+    np.testing.assert_array_equal(A, plant.A)
+    np.testing.assert_array_equal(B, plant.B)
+    np.testing.assert_array_equal(C, plant.C)

@@ -15,8 +15,17 @@ first block row is eq. (21): ``Phi = C A^d``, ``H = [C A B, ..., C A^{d-1} B]``,
 ``Gamma = C B``.
 
 The model is a CasADi ``Function`` obtained by rolling the plant forward
-symbolically; the numeric matrices are its Jacobians (exact, the model being
-linear), so every QP in the package is built from this one model.
+symbolically. The numeric matrices come from the same CasADi model without
+differentiating the whole horizon: the Jacobians of its one-step function
+``(x, u) -> (A x + B u, C x)`` are evaluated numerically once (exact, the
+model being linear) and stacked with blocked numpy products, ``C A^j`` by
+repeated right multiplication and the Markov parameters ``C A^j B`` in one
+product, then laid out by index arithmetic (:func:`condensed_blocks`). That
+costs ``O((d + N) ny n^2)`` flops instead of the ``O(N)`` sparse sweeps of a
+symbolic Jacobian of the rolled-out graph (3.5 s at n = 50, nu = ny = 10,
+N = 100). :meth:`PredictionModel.predict` evaluates the rolled-out CasADi
+function itself, an independent route to the same outputs, and the tests
+check the matrices against it and against a brute-force rollout of the plant.
 """
 
 from __future__ import annotations
@@ -31,7 +40,7 @@ from ..core._budget import prediction_bytes, require_memory
 from ..core.plant import Plant, as_plant
 from ..errors import DimensionError, NonFiniteError
 
-__all__ = ["PredictionModel"]
+__all__ = ["PredictionModel", "condensed_blocks"]
 
 
 class PredictionModel:
@@ -47,7 +56,8 @@ class PredictionModel:
         and output ``y`` (N ny, time-major: ``y(k+d)`` first).
     Phi, H, Gamma:
         The condensed matrices, ``Y = Phi x + H vec(u_past) + Gamma U``
-        (read-only numpy arrays taken from the CasADi Jacobians).
+        (read-only numpy arrays, :func:`condensed_blocks` of the one-step
+        Jacobians of the CasADi model).
     """
 
     def __init__(self, plant: Plant, horizon: int = 1) -> None:
@@ -59,7 +69,11 @@ class PredictionModel:
             f"horizon N = {N} (a prediction of N ny = {N * p.ny} outputs over N nu = {N * p.nu} inputs)",
             "Use a shorter horizon.",
         )
-        self.function = self._build_function()
+
+    @cached_property
+    def function(self) -> ca.Function:
+        """The rolled-out CasADi function ``(x, u_past, u_future) -> y`` (built on first use)."""
+        return self._build_function()
 
     def _build_function(self) -> ca.Function:
         p, N = self.plant, self.horizon
@@ -86,18 +100,27 @@ class PredictionModel:
         return ca.Function("predict", [x, u_past, u_future], [y], ["x", "u_past", "u_future"], ["y"])
 
     @cached_property
+    def step_matrices(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(A, B, C)``: the Jacobians of the CasADi one-step function ``(x, u) -> (A x + B u, C x)``,
+        evaluated once (numerically; exact, the step being linear)."""
+        p = self.plant
+        x, u = ca.MX.sym("x", p.n), ca.MX.sym("u", p.nu)
+        x_next = ca.mtimes(ca.DM(p.A), x) + ca.mtimes(ca.DM(p.B), u)
+        y = ca.mtimes(ca.DM(p.C), x)
+        jac = ca.Function("step_jacobians", [x, u], [ca.jacobian(x_next, x), ca.jacobian(x_next, u), ca.jacobian(y, x)])
+        shapes = ((p.n, p.n), (p.n, p.nu), (p.ny, p.n))
+        return tuple(
+            np.array(ca.DM(m).full(), dtype=np.float64).reshape(shape)
+            for m, shape in zip(jac(np.zeros(p.n), np.zeros(p.nu)), shapes)
+        )
+
+    @cached_property
     def _jacobians(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        f = self.function
-        x, up, U = f.mx_in()
-        (y,) = f.call([x, up, U])
-        jac = ca.Function("predict_jacobians", [x, up, U], [ca.jacobian(y, x), ca.jacobian(y, up), ca.jacobian(y, U)])
-        zeros = [np.zeros(s.numel()) for s in (x, up, U)]
-        mats = []
-        for m, cols in zip(jac(*zeros), (x.numel(), up.numel(), U.numel())):
-            a = np.array(ca.DM(m).full(), dtype=np.float64).reshape(y.numel(), cols)
+        A, B, C = self.step_matrices
+        mats = condensed_blocks(A, B, C, self.plant.delay, self.horizon)
+        for a in mats:
             a.setflags(write=False)
-            mats.append(a)
-        return tuple(mats)
+        return mats
 
     @property
     def Phi(self) -> np.ndarray:
@@ -141,3 +164,33 @@ class PredictionModel:
 
     def __repr__(self) -> str:
         return f"PredictionModel({self.plant!r}, horizon={self.horizon})"
+
+
+def condensed_blocks(A: np.ndarray, B: np.ndarray, C: np.ndarray, delay: int, horizon: int):
+    """``(Phi, H, Gamma)`` of ``Y = Phi x + H vec(u_past) + Gamma U`` from the step matrices, by blocked products.
+
+    With ``M_j = C A^j`` (``ny x n``, ``j = 0 .. d + N - 1``, by repeated
+    right multiplication) and the Markov parameters ``G_j = M_j B`` (one
+    product of the stacked ``M``): block row ``i`` of ``Phi`` is ``M_{d+i}``,
+    block ``(i, p-1)`` of ``H`` is ``G_{i+p}``, block ``(i, j)`` of ``Gamma``
+    is ``G_{i-j}`` for ``j <= i`` and zero above the diagonal (block
+    Toeplitz, laid out by an index array). ``O((d + N) ny n^2)`` flops.
+    """
+    n, nu, ny = A.shape[0], B.shape[1], C.shape[0]
+    d, N = delay, horizon
+    M = np.empty((d + N, ny, n))  # M[j] = C A^j
+    M[0] = C
+    for j in range(1, d + N):
+        M[j] = M[j - 1] @ A
+    n_markov = N + d - 1  # G_0 .. G_{N+d-2}
+    G = (M[:n_markov].reshape(n_markov * ny, n) @ B).reshape(n_markov, ny, nu)
+    Phi = M[d:].reshape(N * ny, n).copy()
+    i = np.arange(N)[:, None]
+    padded = np.concatenate([np.zeros((1, ny, nu)), G[:N]])  # padded[0] = 0, padded[k + 1] = G_k
+    toeplitz = np.where(i >= i.T, i - i.T + 1, 0)  # (i, j) -> i - j + 1 on and below the diagonal, else 0
+    Gamma = padded[toeplitz].transpose(0, 2, 1, 3).reshape(N * ny, N * nu)
+    if d > 1:
+        H = G[i + np.arange(1, d)[None, :]].transpose(0, 2, 1, 3).reshape(N * ny, (d - 1) * nu)
+    else:
+        H = np.zeros((N * ny, 0))
+    return Phi, H, Gamma
