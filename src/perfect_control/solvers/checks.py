@@ -25,6 +25,8 @@ import math
 
 import numpy as np
 import scipy.linalg as sla
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 
 __all__ = [
     "CURVATURE_MAX_VARIABLES",
@@ -46,6 +48,11 @@ __all__ = [
 #: Largest problem whose curvature is computed (a dense eigenvalue problem, once per solver): beyond it
 #: the residuals are judged relative to the size of the terms only.
 CURVATURE_MAX_VARIABLES = 4000
+
+#: The elimination route to ``ker A_eq`` (:func:`_eliminated_null_space`) is taken while the bound
+#: ``||W||_1 ||W||_inf`` of ``||W||_2^2`` stays below this (``Z = [I; -W]``, so ``cond(Z)^2 <= 1 + ||W||_2^2``):
+#: the angle between the computed and the exact null space grows as ``eps cond(Z)``, 1e-10 at this limit.
+_ELIMINATION_MAX_GROWTH = 1e12
 
 #: A curvature below this times ``nz * eps * lambda_max`` is rounding: ``P`` is singular there.
 _SINGULAR_FACTOR = 10.0
@@ -82,8 +89,13 @@ def curvature(P: np.ndarray, A_eq: np.ndarray | None = None) -> float:
     ``mu <= 10 nz eps lambda_max``: the minimiser is not unique), ``inf``
     when the equality rows leave no free direction, and ``nan`` for problems
     larger than :data:`CURVATURE_MAX_VARIABLES` (not computed). The null
-    space is taken from a pivoted QR of ``A_eq'`` (dependent rows allowed).
-    See :func:`curvature_parts` for the singular case.
+    space is parametrised by eliminating a nonsingular sparse block of
+    ``A_eq`` (:func:`_eliminated_null_space`: for a sparse MPC, whose
+    equality rows are the dynamics, the states in terms of the inputs, so
+    that ``Z'PZ`` is the condensed Hessian in an orthonormal basis), and
+    taken from a pivoted QR of ``A_eq'`` when there is no such block
+    (dependent rows). ``P`` and ``A_eq`` may be dense or sparse. See
+    :func:`curvature_parts` for the singular case.
     """
     return curvature_parts(P, A_eq)[0]
 
@@ -107,16 +119,23 @@ def curvature_parts(P: np.ndarray, A_eq: np.ndarray | None = None) -> tuple[floa
         return math.inf, math.inf, np.zeros((0, 0))
     if n > CURVATURE_MAX_VARIABLES:
         return math.nan, math.nan, None
-    H = 0.5 * (P + P.T)
     Z = None
     if A_eq is not None and A_eq.shape[0]:
-        Q, R, _ = sla.qr(A_eq.T, mode="full", pivoting=True)
-        diag = np.abs(np.diag(R))
-        rank = int(np.count_nonzero(diag > max(A_eq.shape) * np.finfo(float).eps * diag.max(initial=0.0)))
-        if rank >= n:
+        Z = _eliminated_null_space(A_eq)
+        if Z is None:  # dependent rows, or no well-conditioned block to eliminate: pivoted QR of A_eq'
+            A_eq = A_eq.toarray() if sp.issparse(A_eq) else np.asarray(A_eq)
+            Q, R, _ = sla.qr(A_eq.T, mode="full", pivoting=True)
+            diag = np.abs(np.diag(R))
+            rank = int(np.count_nonzero(diag > max(A_eq.shape) * np.finfo(float).eps * diag.max(initial=0.0)))
+            Z = Q[:, rank:]
+        if Z.shape[1] == 0:
             return math.inf, math.inf, np.zeros((n, 0))
-        Z = Q[:, rank:]
-        H = Z.T @ H @ Z
+        Ps = sp.csr_matrix(P)  # a sparse MPC's P is block diagonal: Z'PZ at nnz(P) k + n k^2 flops
+        H = Z.T @ np.asarray(Ps @ Z)
+        H = 0.5 * (H + H.T)
+    else:
+        H = 0.5 * (P + P.T)
+        H = H.toarray() if sp.issparse(H) else H
     w, V = np.linalg.eigh(H)
     top = max(float(w[-1]), 0.0)
     singular = w <= _SINGULAR_FACTOR * H.shape[0] * np.finfo(float).eps * top
@@ -126,6 +145,43 @@ def curvature_parts(P: np.ndarray, A_eq: np.ndarray | None = None) -> tuple[floa
     if Z is not None:
         kernel = Z @ kernel
     return mu, mu_plus, kernel
+
+
+def _eliminated_null_space(A_eq) -> np.ndarray | None:
+    """An orthonormal basis of ``ker A_eq`` without a dense factorisation of ``A_eq``, or ``None``.
+
+    The last ``m`` columns of ``A_eq`` (``m x n``) that are not zero form the
+    block ``E_B``, the others ``E_F``; if ``E_B`` is nonsingular (a sparse LU,
+    :func:`scipy.sparse.linalg.splu`), ``W = E_B^{-1} E_F`` and
+    ``Z = [I; -W]`` (rows in the columns' order) spans ``ker A_eq``:
+    ``A_eq Z = E_F - E_B W = 0``. For a sparse MPC, ``z = [U; X; s]`` and
+    ``E_B`` is the dynamics' block in the states, ``I - (S ⊗ A)``, unit lower
+    triangular, so ``W`` maps the inputs to the predicted states and
+    ``Z'PZ`` is the condensed Hessian. ``Z`` is orthonormalised by a QR of
+    the ``n x (n - m)`` basis (the null space only, not ``A_eq``). ``None``
+    when ``E_B`` is singular (dependent rows) or ``W`` so large
+    (:data:`_ELIMINATION_MAX_GROWTH`) that the basis would be inaccurate.
+    """
+    A = sp.csc_matrix(A_eq)
+    m, n = A.shape
+    nonzero = np.flatnonzero(np.diff(A.indptr))
+    if nonzero.size < m:
+        return None  # fewer non-zero columns than rows: the rows are dependent
+    basic = nonzero[nonzero.size - m :]
+    free = np.setdiff1d(np.arange(n), basic, assume_unique=True)
+    try:
+        lu = spla.splu(A[:, basic].tocsc())
+    except RuntimeError:  # exactly singular
+        return None
+    W = lu.solve(A[:, free].toarray()) if free.size else np.zeros((m, 0))
+    with np.errstate(over="ignore", invalid="ignore"):
+        growth = float(np.abs(W).sum(axis=0).max(initial=0.0)) * float(np.abs(W).sum(axis=1).max(initial=0.0))
+    if not (np.isfinite(W).all() and growth <= _ELIMINATION_MAX_GROWTH):
+        return None
+    Z = np.zeros((n, free.size))
+    Z[free, np.arange(free.size)] = 1.0
+    Z[basic] = -W
+    return np.linalg.qr(Z)[0] if free.size else Z
 
 
 def curvature_from_eigenvalues(eigenvalues: np.ndarray) -> float:
