@@ -221,7 +221,9 @@ def test_blocked_matrices_match_casadi_horizon_jacobian_and_rollout(n, nu, ny, d
     model = PredictionModel(plant, horizon=N)
     for mine, oracle in zip((model.Phi, model.H, model.Gamma), _casadi_horizon_jacobians(model)):
         assert mine.shape == oracle.shape
-        np.testing.assert_allclose(mine, oracle, rtol=0, atol=TOL["matrices"] * max(1.0, np.abs(oracle).max(initial=0.0)))
+        np.testing.assert_allclose(
+            mine, oracle, rtol=0, atol=TOL["matrices"] * max(1.0, np.abs(oracle).max(initial=0.0))
+        )
     for seed in range(3):
         x, u_past, U = _case(plant, N, 100 + seed)
         y_matrices = (model.Phi @ x + model.H @ u_past.reshape(-1) + model.Gamma @ U.reshape(-1)).reshape(N, ny)
