@@ -28,6 +28,8 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from ..core._blas import single_threaded_blas
+
 __all__ = [
     "CURVATURE_MAX_VARIABLES",
     "primal_violation",
@@ -119,6 +121,11 @@ def curvature_parts(P: np.ndarray, A_eq: np.ndarray | None = None) -> tuple[floa
         return math.inf, math.inf, np.zeros((0, 0))
     if n > CURVATURE_MAX_VARIABLES:
         return math.nan, math.nan, None
+    with single_threaded_blas():  # a few hundred rows: faster on one thread, and independent of the machine's load
+        return _curvature_parts(P, A_eq, n)
+
+
+def _curvature_parts(P, A_eq, n: int) -> tuple[float, float, np.ndarray | None]:
     Z = None
     if A_eq is not None and A_eq.shape[0]:
         Z = _eliminated_null_space(A_eq)
