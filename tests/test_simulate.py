@@ -206,3 +206,46 @@ def test_a_wrapped_controller_is_named_by_what_it_wraps():
     plant = random_plant(rng_for(9), 2, 2, 2, delay=2)
     with pytest.raises(DimensionError, match="The controller BadController returned it at step 0"):
         simulate(plant, _Wrapper(BadController(np.ones(3))), np.ones(2), 5)
+
+
+#: The batch loop and ``simulate`` form the same products in different orders (a matrix product over the
+#: batch against one matrix-vector product per run): rounding only, relative to each array's largest entry.
+BATCH_RTOL = 1e-12
+
+# (n, nu, ny, d, rank CB or None for full, seed): seeds whose law loop is stable, so that the rounding
+# of the two orders stays at rounding level over the run (an unstable loop amplifies it by its growth).
+BATCH_CASES = [
+    (6, 3, 3, 1, None, 0),
+    (5, 2, 4, 2, None, 1),
+    (8, 4, 3, 3, None, 8),
+    (7, 4, 4, 4, 2, 1),  # rank-deficient CB
+    (4, 5, 3, 5, None, 2),  # more inputs than outputs
+]
+
+
+@pytest.mark.parametrize("n, nu, ny, d, rank, seed", BATCH_CASES)
+def test_simulate_batch_equals_loop_on_random_plants(n, nu, ny, d, rank, seed):
+    """Random plants (delays 1..5, rank-deficient CB), per-run histories and a time-varying reference."""
+    from perfect_control.core.random_plants import rank_deficient_plant
+    from perfect_control.core.simulate import simulate_batch
+
+    rng = np.random.default_rng([51, seed])
+    if rank is None:
+        plant = random_plant(rng, n, nu, ny, d, spectral_radius=0.95)
+    else:
+        plant = rank_deficient_plant(rng, n, nu, ny, d, rank=rank)
+    assert plant.diagnose().rank_CB == (min(n, nu, ny) if rank is None else rank)
+    law = PerfectControl(plant)
+    assert np.abs(law.closed_loop_poles()).max() < 0.97  # a stable loop: see BATCH_CASES
+    steps, batch = 30, 7
+    X0 = rng.standard_normal((batch, n))
+    hist = rng.standard_normal((batch, d - 1, nu))
+    y_ref = rng.standard_normal((steps + 1, ny))
+    bt = simulate_batch(plant, law, X0, steps, y_ref=y_ref, u_history=hist)
+    loops = [simulate(plant, law, X0[i], steps, y_ref=y_ref, u_history=hist[i]) for i in range(batch)]
+    for name in ("x", "u", "y"):
+        ref = np.stack([getattr(t, name) for t in loops])
+        got = getattr(bt, name)
+        assert got.shape == ref.shape
+        np.testing.assert_allclose(got, ref, rtol=0, atol=BATCH_RTOL * np.abs(ref).max())
+    np.testing.assert_array_equal(bt.y_ref, loops[0].y_ref)

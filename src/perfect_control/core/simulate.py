@@ -464,23 +464,52 @@ def simulate_batch(plant: Plant, law: Any, x0s, steps: int, y_ref=None, u_histor
             raise NonFiniteError("u_history must be finite; it holds NaN or inf.")
         hist = np.array(H)
     reference = _reference_function(y_ref, plant, steps)
-    Gx, Gu, Gr = G[:, :n], G[:, n : n + (d - 1) * nu], G[:, n + (d - 1) * nu :]
-    xs = np.empty((batch, steps + 1, n))
-    us = np.empty((batch, steps, nu))
     refs = np.array([reference(k) for k in range(steps + 1)])
-    inputs = np.empty((batch, steps + d - 1, nu))  # u(j) at index j + d - 1
-    inputs[:, : d - 1] = hist[:, ::-1]
-    xs[:, 0] = X0
-    with np.errstate(over="ignore", invalid="ignore"):  # an overflow is refused below, naming its step and run
-        for k in range(steps):
-            past = inputs[:, k : k + d - 1][:, ::-1].reshape(batch, -1)  # u(k-1), ..., u(k-d+1)
-            u = xs[:, k] @ Gx.T + past @ Gu.T + reference(k + d) @ Gr.T
-            us[:, k] = u
-            inputs[:, k + d - 1] = u
-            xs[:, k + 1] = xs[:, k] @ plant.A.T + inputs[:, k] @ plant.B.T
+    xs, inputs = _batch_loop(plant, G, X0, hist, reference, steps)
+    us = inputs[:, d - 1 :]  # u(0), ..., u(steps-1): a view of the input buffer
     _refuse_overflow(xs, us)
     ys = xs @ plant.C.T
     return BatchTrajectory(x=xs, u=us, y=ys, y_ref=refs, u_history=hist, delay=d, dt=plant.dt)
+
+
+def _batch_loop(plant: Plant, G: np.ndarray, X0: np.ndarray, hist: np.ndarray, reference, steps: int):
+    r"""The batch's closed loop by blocked matrix products: ``(xs, inputs)``, batch-major.
+
+    The states of the batch at step k are the rows of ``xs[:, k]`` (a
+    (batch, n) block, unit inner stride) and the inputs sit in time order,
+    ``inputs[:, j + d - 1] = u(j)``, so the ``d - 1`` inputs the law needs,
+    ``u(k-d+1), ..., u(k-1)``, are one (batch, (d-1) nu) block of each row
+    (a strided view, no copy) and the history gain is reordered to match.
+    Each step is four matrix products over the whole batch:
+
+    .. math::  U_k = X_k G_x^T + [u(k-d+1), ..., u(k-1)] G_u^T + (G_r\, y_{ref}(k+d))^T,
+               \quad X_{k+1} = X_k A^T + u(k-d+1) B^T .
+    """
+    d, n, nu = plant.delay, plant.n, plant.nu
+    batch = X0.shape[0]
+    Gx_T = np.ascontiguousarray(G[:, :n].T)
+    # G_u multiplies [u(k-1), ..., u(k-d+1)] (newest first); its blocks reversed multiply them in time order.
+    Gu_time_T = np.ascontiguousarray(G[:, n : n + (d - 1) * nu].reshape(nu, d - 1, nu)[:, ::-1].reshape(nu, -1).T)
+    Gr = G[:, n + (d - 1) * nu :]
+    A_T, B_T = np.ascontiguousarray(plant.A.T), np.ascontiguousarray(plant.B.T)
+    xs = np.empty((batch, steps + 1, n))
+    inputs = np.empty((batch, steps + d - 1, nu))  # u(j) at index j + d - 1
+    inputs[:, : d - 1] = hist[:, ::-1]
+    xs[:, 0] = X0
+    u, tmp_u, x_next, tmp_x = (np.empty((batch, m)) for m in (nu, nu, n, n))
+    with np.errstate(over="ignore", invalid="ignore"):  # an overflow is refused by the caller, naming its step and run
+        for k in range(steps):
+            x = xs[:, k]
+            np.matmul(x, Gx_T, out=u)
+            if d > 1:
+                np.matmul(inputs[:, k : k + d - 1].reshape(batch, (d - 1) * nu), Gu_time_T, out=tmp_u)
+                u += tmp_u
+            u += Gr @ reference(k + d)
+            inputs[:, k + d - 1] = u
+            np.matmul(x, A_T, out=x_next)
+            np.matmul(inputs[:, k], B_T, out=tmp_x)  # inputs[:, k] is u(k-d+1)
+            np.add(x_next, tmp_x, out=xs[:, k + 1])
+    return xs, inputs
 
 
 def _refuse_overflow(xs: np.ndarray, us: np.ndarray) -> None:

@@ -61,6 +61,7 @@ from typing import Any
 import numpy as np
 
 from .._validation import as_positive_int, as_preview, as_solver_options
+from ..core._blas import single_threaded_blas
 from ..core._budget import mpc_bytes, require_memory
 from ..core.inverses import numerical_rank, rank_rule
 from ..core.plant import Plant, as_plant
@@ -360,7 +361,8 @@ class MPC:
         g = float(np.linalg.norm(plant.C, 2)) * float(np.linalg.norm(plant.B, 2)) * powers
         norm = lambda W: float(np.linalg.norm(W, 2))  # noqa: E731
         scale = 2.0 * (norm(w.Q) * g * g + norm(w.R) + 4.0 * norm(w.R_delta))
-        r = rank_rule(H, scale, name="the MPC cost's Hessian in U").rank
+        with single_threaded_blas():  # an (N nu)-sized decomposition: see core._blas
+            r = rank_rule(H, scale, name="the MPC cost's Hessian in U").rank
         if r < H.shape[0]:
             raise InvalidParameterError(
                 f"the MPC cost is not strictly convex in the inputs: its Hessian (size {H.shape[0]}) has rank "

@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
+from ..core._blas import single_threaded_blas
 from ..core.plant import Plant
 from ..qp.prediction import PredictionModel
 from .problem import MPCQP, MPCBounds, MPCWeights, condensed_qp, default_variant, input_hessian, sparse_qp
@@ -76,7 +77,8 @@ def _condensed_kappa(plant: Plant, N: int, weights: MPCWeights) -> float:
     if weights.P_N is not None:
         XU = np.hstack([np.linalg.matrix_power(plant.A, N - 1 - i) @ plant.B for i in range(N)])
         H = H + 2.0 * XU.T @ weights.P_N @ XU
-    ev = np.linalg.eigvalsh(0.5 * (H + H.T))
+    with single_threaded_blas():  # an (N nu)-sized eigenproblem: see core._blas
+        ev = np.linalg.eigvalsh(0.5 * (H + H.T))
     return float(ev[-1] / max(ev[0], ev[-1] * 1e-16, 1e-300))
 
 
