@@ -82,10 +82,7 @@ __all__ = [
 FORMULATIONS = ("condensed", "sparse")
 VARIANTS = ("hard", "penalty", "violation")
 _THETA = "theta = [x; vec(u_past); vec(Y_ref); u(k-1)]"
-
-#: An output map ``Yz`` denser than this is multiplied as a dense array when the cost is formed (the
-#: condensed ``Gamma`` is about half full: sparse-sparse products of it cost ten times the dense ones).
-_DENSE_OUTPUT_MAP = 0.2
+_DENSE_OUTPUT_MAP = 0.2  # an output map Yz denser than this (the condensed Gamma) is multiplied as dense
 
 
 # --------------------------------------------------------------------------- layout of theta
@@ -289,10 +286,9 @@ def input_hessian(Gamma: np.ndarray, weights: MPCWeights, horizon: int) -> np.nd
     nu = weights.R.shape[0]
     D = _difference_operator(N, nu)
     Qb = _output_weights(weights, N)
-    eye = sp.eye(N, format="csr")
-    # The input and rate terms are block banded: formed sparse, then densified (no (N nu)^3 dense products).
+    eye = sp.eye(N, format="csr")  # the input and rate terms are block banded: formed sparse
     banded = sp.kron(eye, sp.csr_matrix(weights.R)) + D.T @ sp.kron(eye, sp.csr_matrix(weights.R_delta)) @ D
-    Hm = Gamma.T @ np.asarray(Qb @ Gamma) + banded.toarray()
+    Hm = Gamma.T @ (Qb @ Gamma) + banded.toarray()
     return Hm + Hm.T  # = 2 Hm, symmetrised
 
 
@@ -344,16 +340,11 @@ def _core_cost(form: _Formulation, weights: MPCWeights, variant: str) -> tuple[s
     R_theta = np.zeros((L.N * L.ny, nth))  # Y_ref out of theta
     R_theta[:, L.slices[2]] = np.eye(L.N * L.ny)
     S, Yz = form.input_part, form.Yz
-    if Yz.nnz > _DENSE_OUTPUT_MAP * Yz.shape[0] * Yz.shape[1]:  # condensed: Gamma is dense, multiply it as dense
-        Yd = Yz.toarray()
-        output_P = sp.csr_matrix(Yd.T @ np.asarray(Qb @ Yd))
-        output_q = Yd.T @ np.asarray(Qb @ (form.Ytheta - R_theta))
-    else:  # sparse: (I ⊗ C) is block diagonal
-        output_P = Yz.T @ Qb @ Yz
-        output_q = Yz.T @ (Qb @ (form.Ytheta - R_theta))
-    P_core = 2.0 * (output_P + S.T @ (Rb + D.T @ Rdb @ D) @ S)
+    if Yz.nnz > _DENSE_OUTPUT_MAP * Yz.shape[0] * Yz.shape[1]:  # condensed: Gamma is dense, multiplied as dense
+        Yz = Yz.toarray()
+    P_core = 2.0 * (sp.csr_matrix(Yz.T @ (Qb @ Yz)) + S.T @ (Rb + D.T @ Rdb @ D) @ S)
     # The first rate is D U - E u(k-1): its cross term with theta enters q.
-    q_theta = 2.0 * output_q - 2.0 * (S.T @ (D.T @ (Rdb @ _previous_input_map(L))))
+    q_theta = 2.0 * (Yz.T @ (Qb @ (form.Ytheta - R_theta))) - 2.0 * (S.T @ (D.T @ (Rdb @ _previous_input_map(L))))
     q_theta = np.asarray(q_theta)
     if weights.P_N is not None:  # (x_last - x_s)' P_N (x_last - x_s), x_last - x_s = Xtheta theta + Xz z_core
         PN = sp.csr_matrix(weights.P_N)
