@@ -17,6 +17,8 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from ..core._blas import single_threaded_blas
+
 __all__ = ["KKTPoint", "refine_on_active_set", "kkt_solve"]
 
 #: KKT solves the active-set refinement may spend (each corrects the guessed active set once).
@@ -132,7 +134,7 @@ def kkt_solve(
     if n + k <= _DENSE_KKT_MAX:
         Aa = A[rows]
         K = np.block([[P, Aa.T], [Aa, np.zeros((k, k))]])
-        with np.errstate(all="ignore"), warnings.catch_warnings():
+        with np.errstate(all="ignore"), warnings.catch_warnings(), single_threaded_blas():  # see core._blas
             warnings.simplefilter("ignore")  # SciPy's LinAlgWarning on a singular matrix: handled below
             try:
                 lu = sla.lu_factor(K, check_finite=False)

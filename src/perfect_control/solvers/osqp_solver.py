@@ -107,6 +107,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
+from ..core._blas import single_threaded_blas
 from ..errors import InvalidParameterError, InvalidTypeError, SolverError
 from .checker import AnswerChecker, Assessment
 from .checks import primal_violation
@@ -268,7 +269,8 @@ class OSQPSolver(QPSolver):
         self._P_pinv = None
         if 0 < n <= _REFINE_MAX_VARIABLES:  # one eigendecomposition: P^+ and, without equality rows, mu
             P = checker.P
-            w, V = np.linalg.eigh(0.5 * (P + P.T))
+            with single_threaded_blas():  # up to 2000 rows, at construction: see core._blas
+                w, V = np.linalg.eigh(0.5 * (P + P.T))
             keep = np.abs(w) > n * np.finfo(np.float64).eps * np.abs(w).max(initial=0.0)
             self._P_pinv = (V * np.where(keep, 1.0 / np.where(keep, w, 1.0), 0.0)) @ V.T
             checker.seed_curvature(w)
