@@ -19,9 +19,9 @@ symbolically. The numeric matrices come from the same CasADi model without
 differentiating the whole horizon: the Jacobians of its one-step function
 ``(x, u) -> (A x + B u, C x)`` are evaluated numerically once (exact, the
 model being linear) and stacked with blocked numpy products, ``C A^j`` by
-repeated right multiplication and the Markov parameters ``C A^j B`` in one
-product, then laid out by index arithmetic (:func:`condensed_blocks`). That
-costs ``O((d + N) ny n^2)`` flops instead of the ``O(N)`` sparse sweeps of a
+repeated right multiplication and the Markov parameters ``C A^j B``, then
+laid out by index arithmetic (:func:`condensed_blocks`). That costs
+``O((d + N) ny n^2)`` flops instead of the ``O(N)`` sparse sweeps of a
 symbolic Jacobian of the rolled-out graph (3.5 s at n = 50, nu = ny = 10,
 N = 100). :meth:`PredictionModel.predict` evaluates the rolled-out CasADi
 function itself, an independent route to the same outputs, and the tests
@@ -50,10 +50,6 @@ class PredictionModel:
     ----------
     plant, horizon:
         The plant and N.
-    function:
-        The ``casadi.Function`` named ``"predict"`` with inputs ``x`` (n),
-        ``u_past`` ((d-1) nu, newest first), ``u_future`` (N nu, time-major)
-        and output ``y`` (N ny, time-major: ``y(k+d)`` first).
     Phi, H, Gamma:
         The condensed matrices, ``Y = Phi x + H vec(u_past) + Gamma U``
         (read-only numpy arrays, :func:`condensed_blocks` of the one-step
@@ -72,7 +68,11 @@ class PredictionModel:
 
     @cached_property
     def function(self) -> ca.Function:
-        """The rolled-out CasADi function ``(x, u_past, u_future) -> y`` (built on first use)."""
+        """The rolled-out CasADi ``Function`` named ``"predict"`` (built on first use).
+
+        Inputs ``x`` (n), ``u_past`` ((d-1) nu, newest first), ``u_future``
+        (N nu, time-major); output ``y`` (N ny, time-major: ``y(k+d)`` first).
+        """
         return self._build_function()
 
     def _build_function(self) -> ca.Function:
@@ -170,8 +170,7 @@ def condensed_blocks(A: np.ndarray, B: np.ndarray, C: np.ndarray, delay: int, ho
     """``(Phi, H, Gamma)`` of ``Y = Phi x + H vec(u_past) + Gamma U`` from the step matrices, by blocked products.
 
     With ``M_j = C A^j`` (``ny x n``, ``j = 0 .. d + N - 1``, by repeated
-    right multiplication) and the Markov parameters ``G_j = M_j B`` (one
-    product of the stacked ``M``): block row ``i`` of ``Phi`` is ``M_{d+i}``,
+    right multiplication) and the Markov parameters ``G_j = M_j B``: block row ``i`` of ``Phi`` is ``M_{d+i}``,
     block ``(i, p-1)`` of ``H`` is ``G_{i+p}``, block ``(i, j)`` of ``Gamma``
     is ``G_{i-j}`` for ``j <= i`` and zero above the diagonal (block
     Toeplitz, laid out by an index array). ``O((d + N) ny n^2)`` flops.
@@ -183,7 +182,10 @@ def condensed_blocks(A: np.ndarray, B: np.ndarray, C: np.ndarray, delay: int, ho
     for j in range(1, d + N):
         M[j] = M[j - 1] @ A
     n_markov = N + d - 1  # G_0 .. G_{N+d-2}
-    G = (M[:n_markov].reshape(n_markov * ny, n) @ B).reshape(n_markov, ny, nu)
+    # One (ny x n)(n x nu) product per block, not one stacked product: G_0 is then C @ B to the bit, the same
+    # rounding as Plant.CB (a stacked product may take another BLAS kernel, and a C B that is small against
+    # ||C|| ||B|| carries its rounding relative to ||C|| ||B||, 1e-7 of itself in a near rank-deficient case).
+    G = np.stack([M[j] @ B for j in range(n_markov)]) if n_markov else np.zeros((0, ny, nu))
     Phi = M[d:].reshape(N * ny, n).copy()
     i = np.arange(N)[:, None]
     padded = np.concatenate([np.zeros((1, ny, nu)), G[:N]])  # padded[0] = 0, padded[k + 1] = G_k
