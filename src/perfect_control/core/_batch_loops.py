@@ -114,23 +114,28 @@ def predicted_state_loop(plant: Plant, K, G, X0, hist, reference, steps: int):
     batch = X0.shape[0]
     Gr = G[:, n + (d - 1) * nu :]
     K_T, A_T, B_T = (np.ascontiguousarray(M.T) for M in (K, plant.A, plant.B))
-    xs = np.empty((batch, steps + d, n))  # x(0), ..., x(steps + d - 1)
+    xs = np.empty((batch, steps + 1, n))  # x(0), ..., x(steps): returned, contiguous
+    beyond = np.empty((batch, d - 1, n))  # x(steps + 1), ..., x(steps + d - 1): computed, dropped
     inputs = np.empty((batch, steps + d - 1, nu))  # u(j) at index j + d - 1
     inputs[:, : d - 1] = hist[:, ::-1]
     xs[:, 0] = X0
+
+    def state(j: int) -> np.ndarray:  # x(j), a (batch, n) view
+        return xs[:, j] if j <= steps else beyond[:, j - steps - 1]
+
     tmp_x = np.empty((batch, n))
     with np.errstate(over="ignore", invalid="ignore"):  # an overflow is redone by the caller in the loop's order
         for j in range(d - 1):  # x(j+1) = A x(j) + B u(j-d+1), from the history
-            np.matmul(xs[:, j], A_T, out=tmp_x)
+            np.matmul(state(j), A_T, out=tmp_x)
             tmp_x += inputs[:, j] @ B_T
-            xs[:, j + 1] = tmp_x
+            state(j + 1)[...] = tmp_x
         u = np.empty((batch, nu))
         for k in range(steps):
-            xi = xs[:, k + d - 1]
+            xi = state(k + d - 1)
             np.matmul(xi, K_T, out=u)
             u += Gr @ reference(k + d)
             inputs[:, k + d - 1] = u
             np.matmul(xi, A_T, out=tmp_x)
             tmp_x += u @ B_T
-            xs[:, k + d] = tmp_x
-    return xs[:, : steps + 1], inputs, xs[:, -1]
+            state(k + d)[...] = tmp_x
+    return xs, inputs, state(steps + d - 1)

@@ -476,7 +476,7 @@ def simulate_batch(plant: Plant, law: Any, x0s, steps: int, y_ref=None, u_histor
             xs, inputs = batch_loop(plant, G, X0, hist, reference, steps)
     us = inputs[:, d - 1 :]  # u(0), ..., u(steps-1): a view of the input buffer
     _refuse_overflow(xs, us)
-    ys = xs @ plant.C.T
+    ys = (xs.reshape(-1, n) @ np.ascontiguousarray(plant.C.T)).reshape(xs.shape[0], steps + 1, ny)  # one product
     return BatchTrajectory(x=xs, u=us, y=ys, y_ref=refs, u_history=hist, delay=d, dt=plant.dt)
 
 
