@@ -27,6 +27,7 @@ import numpy as np
 
 from .._validation import as_positive_int, as_real_array, as_vector
 from ..errors import DimensionError, InvalidTypeError, NonFiniteError, PerfectControlError
+from ._batch_loops import batch_loop, predicted_state_gain, predicted_state_loop
 from ._budget import require_memory, trajectory_bytes
 from ._step_inputs import is_exact_finite
 from .plant import Plant, as_plant
@@ -464,22 +465,18 @@ def simulate_batch(plant: Plant, law: Any, x0s, steps: int, y_ref=None, u_histor
             raise NonFiniteError("u_history must be finite; it holds NaN or inf.")
         hist = np.array(H)
     reference = _reference_function(y_ref, plant, steps)
-    Gx, Gu, Gr = G[:, :n], G[:, n : n + (d - 1) * nu], G[:, n + (d - 1) * nu :]
-    xs = np.empty((batch, steps + 1, n))
-    us = np.empty((batch, steps, nu))
     refs = np.array([reference(k) for k in range(steps + 1)])
-    inputs = np.empty((batch, steps + d - 1, nu))  # u(j) at index j + d - 1
-    inputs[:, : d - 1] = hist[:, ::-1]
-    xs[:, 0] = X0
-    with np.errstate(over="ignore", invalid="ignore"):  # an overflow is refused below, naming its step and run
-        for k in range(steps):
-            past = inputs[:, k : k + d - 1][:, ::-1].reshape(batch, -1)  # u(k-1), ..., u(k-d+1)
-            u = xs[:, k] @ Gx.T + past @ Gu.T + reference(k + d) @ Gr.T
-            us[:, k] = u
-            inputs[:, k + d - 1] = u
-            xs[:, k + 1] = xs[:, k] @ plant.A.T + inputs[:, k] @ plant.B.T
+    K = predicted_state_gain(plant, G)
+    xs, inputs = batch_loop(plant, G, X0, hist, reference, steps) if K is None else (None, None)
+    if K is not None:
+        xs, inputs, last = predicted_state_loop(plant, K, G, X0, hist, reference, steps)
+        # NaN and inf propagate to the last state computed (every input and state feeds it): if it is
+        # finite, so is everything; else the loop in the law's own order says where and in which run.
+        if not np.isfinite(last).all():
+            xs, inputs = batch_loop(plant, G, X0, hist, reference, steps)
+    us = inputs[:, d - 1 :]  # u(0), ..., u(steps-1): a view of the input buffer
     _refuse_overflow(xs, us)
-    ys = xs @ plant.C.T
+    ys = (xs.reshape(-1, n) @ np.ascontiguousarray(plant.C.T)).reshape(xs.shape[0], steps + 1, ny)  # one product
     return BatchTrajectory(x=xs, u=us, y=ys, y_ref=refs, u_history=hist, delay=d, dt=plant.dt)
 
 

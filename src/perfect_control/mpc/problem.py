@@ -82,6 +82,7 @@ __all__ = [
 FORMULATIONS = ("condensed", "sparse")
 VARIANTS = ("hard", "penalty", "violation")
 _THETA = "theta = [x; vec(u_past); vec(Y_ref); u(k-1)]"
+_DENSE_OUTPUT_MAP = 0.2  # an output map Yz denser than this (the condensed Gamma) is multiplied as dense
 
 
 # --------------------------------------------------------------------------- layout of theta
@@ -283,9 +284,11 @@ def input_hessian(Gamma: np.ndarray, weights: MPCWeights, horizon: int) -> np.nd
     """
     N = horizon
     nu = weights.R.shape[0]
-    D = _difference_operator(N, nu).toarray()
-    Qb = _output_weights(weights, N).toarray()
-    Hm = Gamma.T @ Qb @ Gamma + np.kron(np.eye(N), weights.R) + D.T @ np.kron(np.eye(N), weights.R_delta) @ D
+    D = _difference_operator(N, nu)
+    Qb = _output_weights(weights, N)
+    eye = sp.eye(N, format="csr")  # the input and rate terms are block banded: formed sparse
+    banded = sp.kron(eye, sp.csr_matrix(weights.R)) + D.T @ sp.kron(eye, sp.csr_matrix(weights.R_delta)) @ D
+    Hm = Gamma.T @ (Qb @ Gamma) + banded.toarray()
     return Hm + Hm.T  # = 2 Hm, symmetrised
 
 
@@ -337,7 +340,9 @@ def _core_cost(form: _Formulation, weights: MPCWeights, variant: str) -> tuple[s
     R_theta = np.zeros((L.N * L.ny, nth))  # Y_ref out of theta
     R_theta[:, L.slices[2]] = np.eye(L.N * L.ny)
     S, Yz = form.input_part, form.Yz
-    P_core = 2.0 * (Yz.T @ Qb @ Yz + S.T @ (Rb + D.T @ Rdb @ D) @ S)
+    if Yz.nnz > _DENSE_OUTPUT_MAP * Yz.shape[0] * Yz.shape[1]:  # condensed: Gamma is dense, multiplied as dense
+        Yz = Yz.toarray()
+    P_core = 2.0 * (sp.csr_matrix(Yz.T @ (Qb @ Yz)) + S.T @ (Rb + D.T @ Rdb @ D) @ S)
     # The first rate is D U - E u(k-1): its cross term with theta enters q.
     q_theta = 2.0 * (Yz.T @ (Qb @ (form.Ytheta - R_theta))) - 2.0 * (S.T @ (D.T @ (Rdb @ _previous_input_map(L))))
     q_theta = np.asarray(q_theta)
