@@ -12,6 +12,9 @@ Solver names:
 - ``"osqp"``: OSQP's own Python API, ``update`` + warm start, a checked
   first pass at eps 1e-4 and the accurate settings when it is refused
   (:mod:`~perfect_control.solvers.osqp_solver`);
+- ``"daqp"``: DAQP's own ``daqp.Model``, the dense Hessian factorised once,
+  ``update`` of the changed vectors and the working set kept between solves
+  (:mod:`~perfect_control.solvers.daqp_solver`);
 - ``"qpsolvers:<name>"``: a backend of qpsolvers, solved afresh each call
   (:mod:`~perfect_control.solvers.qpsolvers_solver`);
 - ``"casadi:<plugin>"``: a CasADi conic plugin
@@ -47,6 +50,7 @@ from .contract import (
     SolveRecord,
     Tolerance,
 )
+from .daqp_solver import DAQP_DEFAULTS, DAQPSolver
 from .osqp_solver import OSQP_DEFAULTS, OSQP_FIRST_PASS, OSQPSolver
 from .qpsolvers_solver import QpsolversSolver
 
@@ -60,6 +64,7 @@ __all__ = [
     "DUAL_TOLERANCE",
     "EXPECTED_ACCURACY",
     "OSQP_DEFAULTS",
+    "DAQP_DEFAULTS",
     "OSQP_FIRST_PASS",
     "QPProblem",
     "QPSolution",
@@ -92,6 +97,7 @@ EXPECTED_ACCURACY: dict[str, Tolerance] = {
     ),
     "qpsolvers:osqp": Tolerance(1e-7, _POLISHED + " (same OSQP, solved from scratch)"),
     "casadi:osqp": Tolerance(1e-7, _POLISHED + " (CasADi's bundled OSQP)"),
+    "daqp": Tolerance(1e-9, _EXACT + " (DAQP's own Model, warm started from the last working set)"),
     "qpsolvers:daqp": Tolerance(1e-9, _EXACT),
     "casadi:daqp": Tolerance(1e-9, _EXACT),
     "qpsolvers:quadprog": Tolerance(1e-9, _EXACT + " (Goldfarb-Idnani dual method)"),
@@ -127,14 +133,14 @@ def expected_accuracy(name: str) -> Tolerance:
 
 @cache
 def _available() -> tuple[str, ...]:
-    names = ["osqp"]
+    names = ["osqp", "daqp"]
     names += [f"qpsolvers:{s}" for s in sorted(qpsolvers.available_solvers)]
     names += [f"casadi:{p}" for p in casadi_plugins()]
     return tuple(names)
 
 
 def available_solvers() -> list[str]:
-    """Names accepted by :func:`make_solver` on this machine: ``"osqp"``, ``"qpsolvers:*"``, ``"casadi:*"``."""
+    """Names accepted by :func:`make_solver` on this machine: ``"osqp"``, ``"daqp"``, ``"qpsolvers:*"``, ``"casadi:*"``."""
     return list(_available())
 
 
@@ -144,7 +150,7 @@ def make_solver(name: str, problem: QPProblem, options: dict | None = None, verb
     Parameters
     ----------
     name:
-        ``"osqp"``, ``"qpsolvers:<backend>"`` or ``"casadi:<plugin>"``; see
+        ``"osqp"``, ``"daqp"``, ``"qpsolvers:<backend>"`` or ``"casadi:<plugin>"``; see
         :func:`available_solvers`.
     problem:
         The QP; its ``P`` and ``A`` are fixed from now on, its vectors are
@@ -186,11 +192,13 @@ def make_solver(name: str, problem: QPProblem, options: dict | None = None, verb
     family, _, backend = name.partition(":")
     if name == "osqp":
         return OSQPSolver(problem, opts, **tols)
+    if name == "daqp":
+        return DAQPSolver(problem, opts, **tols)
     if family == "qpsolvers" and backend:
         return QpsolversSolver(backend, problem, opts, **tols)
     if family == "casadi" and backend:
         return CasadiSolver(backend, problem, opts, **tols)
     raise InvalidParameterError(
-        f"unknown solver {name!r}; use 'osqp', 'qpsolvers:<name>' or 'casadi:<plugin>'. "
+        f"unknown solver {name!r}; use 'osqp', 'daqp', 'qpsolvers:<name>' or 'casadi:<plugin>'. "
         f"Available here: {', '.join(available_solvers())}."
     )

@@ -1,0 +1,298 @@
+"""DAQP through its own ``daqp.Model``: the Hessian factorised once, per step only the changed vectors, warm started.
+
+DAQP (Arnström, Bemporad and Axehill, IEEE TAC 2022) is a dual active-set
+solver for dense QPs
+
+.. math::  \\min_z \\tfrac12 z^T H z + f^T z \\quad \\text{s.t.} \\quad
+           b_{lower} \\le \\begin{bmatrix} z_{1:m_s} \\\\ A z \\end{bmatrix} \\le b_{upper},
+
+where the first ``m_s`` rows are simple bounds on the first ``m_s`` variables.
+The adapter maps the package's OSQP form ``l <= A z <= u`` onto it once, at
+set-up:
+
+- rows of ``A`` with one non-zero equal to 1 (:func:`~perfect_control.solvers.backend.split_box_rows`)
+  become DAQP's simple bounds (``m_s`` is one more than the largest variable
+  so bounded; a variable below it without a bound row gets ``±1e30``, DAQP's
+  infinity), the other rows its dense general rows;
+- a row with ``l_i = u_i`` is an equality, DAQP's ``sense = 5``
+  (active and immutable); the sense is sent again only when the pattern of
+  equality rows changes;
+- absent sides (``±inf``) are given at ``±1e30``
+  (:data:`~perfect_control.solvers.contract.BOUND_CLIP`).
+
+Per step
+    ``solve(q, l, u)`` calls ``Model.update`` with only what changed
+    (``f`` when ``q`` is given, ``bupper``/``blower`` when ``l`` or ``u``
+    is) and ``Model.solve``. The model keeps the factorisation of ``H`` and
+    the working set of the last solve, so a step whose active set did not
+    change costs one or two iterations. DAQP's multipliers ``lam`` follow
+    OSQP's sign convention (``Hz + f + A'lam = 0``, ``lam_i > 0`` at an active
+    upper side) and are mapped back to the rows of ``A``.
+
+Certification
+    An answer is accepted from the returned point and multipliers only:
+    :meth:`~perfect_control.solvers.checker.AnswerChecker.quick_accept` checks
+    the violation of ``l <= Az <= u`` against its rounding floor and bounds the
+    error of ``z`` by the stationarity residual ``||Hz + f + A'y||_2`` over
+    the curvature ``mu`` of ``H`` plus the complementarity term, in a few
+    matrix-vector products; an answer it does not accept goes to the full
+    :meth:`~perfect_control.solvers.checker.AnswerChecker.assess` (the relative
+    violation test, the distance to the verified KKT point of the active
+    set). DAQP's own exit flag is necessary (``1`` optimal) but never
+    sufficient. A negative flag raises
+    :class:`~perfect_control.errors.SolverError` (``-1``, infeasible:
+    :class:`~perfect_control.errors.InfeasibleError`) whose record's status
+    names the flag (:data:`~perfect_control.solvers.exit_codes.DAQP_EXIT_FLAGS`).
+
+A singular ``H``
+    DAQP solves a positive semidefinite QP by proximal-point iterations
+    (its ``eps_prox``, automatic by default). The minimiser is then not
+    unique, and what is certified is what the checks of a singular ``P``
+    certify (see :class:`~perfect_control.solvers.checker.AnswerChecker`):
+    small stationarity and complementarity residuals relative to the terms,
+    and the error of the part of ``z`` that every minimiser shares; not
+    which minimiser was returned. ``solver="auto"`` sends such problems to
+    OSQP (:func:`~perfect_control.solvers.selection.choose_solver`).
+
+Options (:data:`DAQP_DEFAULTS`) are DAQP's settings; the adapter checks their
+names and types itself, as ``Model.settings`` accepts any key silently.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+import time
+from typing import Any
+
+import daqp
+import numpy as np
+
+from ..errors import InvalidParameterError, InvalidTypeError, SolverError
+from .backend import split_box_rows
+from .checker import AnswerChecker
+from .contract import BOUND_CLIP, QPProblem, QPSolution, QPSolver, SolveRecord
+from .exit_codes import DAQP_EXIT_FLAGS, DAQP_INFEASIBLE, exit_text
+from .silence import silenced
+
+__all__ = ["DAQP_DEFAULTS", "DAQPSolver"]
+
+#: Settings every DAQP solve uses unless overridden. ``primal_tol = 1e-10``: DAQP adds a violated row to
+#: the working set only beyond this (its default 1e-6 would leave violations above the package's primal
+#: tolerance 1e-7 to the checks); ``dual_tol = 1e-14``: a row leaves the working set when its multiplier
+#: has the wrong sign beyond this (at its default 1e-12 it can stop early on a singular problem, a
+#: bounded least-squares stage; the same setting as the package's ``"qpsolvers:daqp"``).
+DAQP_DEFAULTS: dict[str, Any] = {"primal_tol": 1e-10, "dual_tol": 1e-14}
+
+#: DAQP's integer settings; every other setting is a float.
+_INT_SETTINGS = frozenset({"cycle_tol", "iter_limit", "eq_reduction", "presolve"})
+#: Settings that must be >= 0 (``eps_prox`` and ``eta_prox`` take negative values: automatic).
+_NONNEGATIVE = frozenset(
+    {"primal_tol", "dual_tol", "zero_tol", "pivot_tol", "progress_tol", "sing_tol", "refactor_tol", "time_limit"}
+)
+_OPTIMAL = 1
+_SOFT_OPTIMAL = 2
+_EQUALITY = 5  # DAQP's sense bits ACTIVE | IMMUTABLE
+_isfinite = math.isfinite
+_clock = time.perf_counter
+
+
+def _settings_of(options: dict, name: str) -> dict:
+    """:data:`DAQP_DEFAULTS` merged with ``options``, each checked by name, type and range."""
+    known = set(daqp.Model().settings)
+    for key, value in options.items():
+        if key not in known:
+            raise InvalidParameterError(
+                f"{name}: DAQP has no setting {key!r}; its settings are {', '.join(sorted(known))}."
+            )
+        if key in _INT_SETTINGS:
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+                raise InvalidTypeError(f"{name}: the setting {key!r} must be an integer, got {value!r}.")
+            if key == "iter_limit" and value < 1:
+                raise InvalidParameterError(f"{name}: the setting 'iter_limit' must be >= 1, got {value}.")
+        elif isinstance(value, bool) or not isinstance(value, numbers.Real):
+            raise InvalidTypeError(
+                f"{name}: the setting {key!r} must be a number, got {value!r} of type {type(value).__name__}."
+            )
+        elif key in _NONNEGATIVE and not value >= 0:
+            raise InvalidParameterError(f"{name}: the setting {key!r} must be >= 0, got {value!r}.")
+    return {**DAQP_DEFAULTS, **options}
+
+
+class DAQPSolver(QPSolver):
+    """A dense QP solved by DAQP's ``Model``, set up once; :meth:`solve` updates only what changed.
+
+    Parameters
+    ----------
+    problem:
+        The QP; ``P`` is used as the full symmetric matrix (dense).
+    options:
+        DAQP settings overriding :data:`DAQP_DEFAULTS`.
+    primal_tolerance, dual_tolerance:
+        Accepted constraint violation and implied error, see
+        :class:`~perfect_control.solvers.checker.AnswerChecker`.
+    verbose:
+        Let DAQP print (it prints nothing in a normal solve).
+
+    Attributes
+    ----------
+    name: ``"daqp"``.
+    problem: the problem the solver was set up with (its matrices are fixed).
+    checker: the :class:`~perfect_control.solvers.checker.AnswerChecker` that judges each answer.
+    settings: the DAQP settings in use.
+    """
+
+    _handles = ("_model",)
+
+    def __init__(
+        self,
+        problem: QPProblem,
+        options: dict | None = None,
+        *,
+        primal_tolerance: float,
+        dual_tolerance: float | None = None,
+        verbose: bool = False,
+        name: str = "daqp",
+    ) -> None:
+        self.name = name
+        self.problem = problem
+        self.verbose = bool(verbose)
+        self.settings = _settings_of(dict(options or {}), name)
+        self.checker = checker = AnswerChecker(problem, primal_tolerance, dual_tolerance, name=name)
+        n, m = problem.n_variables, problem.n_constraints
+        box_rows, box_vars, general = split_box_rows(problem.A)
+        ms = int(box_vars.max()) + 1 if box_vars.size else 0
+        # DAQP's rows are [z_0 .. z_{ms-1}; A_general z]; row j of DAQP takes entry order[j] of [v; absent]
+        order = np.full(ms + general.size, m, dtype=np.intp)
+        order[box_vars] = box_rows
+        order[ms:] = general
+        self._ms = ms
+        self._identity = bool(order.size == m and np.array_equal(order, np.arange(m)))
+        self._order = order
+        self._rows = order < m  # DAQP rows that are rows of A (the others: absent simple bounds)
+        self._A_general = np.ascontiguousarray(checker.A[general]) if general.size else np.zeros((0, n))
+        self._H = np.ascontiguousarray(0.5 * (checker.P + checker.P.T))
+        self._eq = np.zeros(order.size, dtype=bool)
+        self._resend = False
+        self._set_up(None)
+
+    # ------------------------------------------------------------ the DAQP form
+    def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(bupper, blower)`` of DAQP's rows from the checker's clipped ``u``, ``l``."""
+        checker = self.checker
+        if self._identity:
+            return checker.u_clipped, checker.l_clipped
+        order = self._order
+        upper = np.append(checker.u_clipped, BOUND_CLIP)[order]
+        lower = np.append(checker.l_clipped, -BOUND_CLIP)[order]
+        return upper, lower
+
+    def _sense(self, upper: np.ndarray, lower: np.ndarray, start: np.ndarray | None = None) -> np.ndarray:
+        """DAQP's sense: ``5`` on equality rows, the working set ``start`` (or 0) elsewhere; keeps the pattern."""
+        eq = upper == lower
+        self._eq = eq
+        sense = np.zeros(eq.size, dtype=np.intc) if start is None else np.array(start, dtype=np.intc)
+        sense[eq] = _EQUALITY
+        return sense
+
+    def _set_up(self, start: np.ndarray | None) -> None:
+        """DAQP's model for the problem with the checker's current vectors (working set ``start``, if given)."""
+        upper, lower = self._bounds()
+        self._model = model = daqp.Model()
+        model.settings = self.settings
+        with silenced(not self.verbose):
+            flag, _ = model.setup(
+                self._H, np.array(self.checker.q), self._A_general, upper, lower, self._sense(upper, lower, start)
+            )
+        if flag < 0:
+            raise SolverError(
+                f"{self.name} refused the problem at setup: DAQP exit flag {flag} "
+                f"({exit_text(DAQP_EXIT_FLAGS, flag)}). A non-convex P is refused; use another solver otherwise."
+            )
+
+    # ------------------------------------------------------------ copies and pickles
+    def _warm_point(self) -> np.ndarray | None:
+        """The working set of the last answer as DAQP's sense (from the signs of its non-zero multipliers)."""
+        lam = getattr(self, "_lam", None)
+        if lam is None:
+            return None
+        return np.where(lam > 0, 1, np.where(lam < 0, 3, 0)).astype(np.intc)  # ACTIVE, ACTIVE | LOWER
+
+    def _restore(self, point) -> str:
+        """DAQP set up again with the current vectors, from the carried working set."""
+        self._set_up(point)
+        if point is None:
+            return ""
+        return (
+            f"{self.name} set up again by a copy or unpickling: warm started from the working set of the last "
+            "answer (its non-zero multipliers)"
+        )
+
+    # ------------------------------------------------------------ per step
+    def solve(self, q=None, l=None, u=None) -> QPSolution:
+        """Update what changed (``Model.update``), solve warm started from the last working set, check."""
+        checker = self.checker
+        checker.take(q, l, u)
+        if self._resend:
+            q, l = checker.q, checker.l
+        model = self._model
+        t0 = _clock()
+        if q is not None and not _isfinite(q.dot(q)) and not np.isfinite(q).all():
+            self._resend = True
+            raise SolverError(
+                f"{self.name} refused the data of this solve: q holds NaN or inf (the step's data overflowed: "
+                "rescale the plant's units)."
+            )
+        if l is not None or u is not None:
+            upper, lower = self._bounds()
+            eq = upper == lower
+            if (eq != self._eq).any():  # another pattern of equality rows: a new sense (a cold working set)
+                code = model.update(f=q, bupper=upper, blower=lower, sense=self._sense(upper, lower))
+            else:
+                code = model.update(f=q, bupper=upper, blower=lower)
+        elif q is not None:
+            code = model.update(f=q)
+        else:
+            code = 0
+        if code < 0:
+            self._resend = True
+            raise SolverError(
+                f"{self.name} refused the data of this solve (DAQP's update returned {code}): check that "
+                "l <= u in every row."
+            )
+        self._resend = False
+        z, _, flag, info = model.solve()  # DAQP's solve prints nothing (its set-up is silenced)
+        elapsed = _clock() - t0
+        lam = info["lam"]
+        self._lam = lam
+        y = lam if self._identity else self._duals(lam)
+        if flag == _OPTIMAL:
+            accepted = checker.quick_accept(z, y)
+            if accepted is not None:  # the per-step path
+                estimate, violation, stationarity, objective = accepted
+                record = SolveRecord(
+                    self.name, "optimal", True, info["iterations"], objective, violation, stationarity,
+                    _clock() - t0, info, estimate, "",
+                )  # fmt: skip
+                return QPSolution(z, y, record)
+        status = f"DAQP exit flag {flag} ({exit_text(DAQP_EXIT_FLAGS, flag)})"
+        ok = flag in (_OPTIMAL, _SOFT_OPTIMAL)
+        if not ok:
+            z = np.full(z.size, np.nan) if flag == DAQP_INFEASIBLE else z
+        return checker.finish(
+            z,
+            y if ok else None,
+            status="optimal" if flag == _OPTIMAL else status,
+            ok=ok,
+            iterations=info["iterations"],
+            solve_time=elapsed,
+            infeasible=flag == DAQP_INFEASIBLE,
+            raw=info,
+        )
+
+    def _duals(self, lam: np.ndarray) -> np.ndarray:
+        """Multipliers of the rows of ``A`` from DAQP's (absent simple bounds dropped)."""
+        y = np.zeros(self.checker.l.size)
+        rows = self._rows
+        y[self._order[rows]] = lam[rows]
+        return y
