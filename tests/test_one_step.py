@@ -69,6 +69,8 @@ MAY_REFUSE: dict[tuple[str, str], str] = {
     ("qpsolvers:quadprog", "least-squares"): "quadprog needs a positive definite Hessian",
     ("casadi:qpoases", "least-squares"): "qpOASES declares the singular unconstrained QP unbounded",
     ("casadi:daqp", "least-squares"): "DAQP needs a positive definite Hessian",
+    ("daqp", "least-squares"): "DAQP's proximal-point iterations on the singular Hessian M'M of a rank-deficient "
+    "plant report an unbounded problem (exit flag -3); solver='auto' gives such a QP to OSQP",
     ("qpsolvers:daqp", "least-squares"): "DAQP (dual tolerance 1e-14) finds no solution on some singular Hessians",
     ("casadi:qrqp", "least-squares"): "QRQP: singular KKT matrix",
     ("qpsolvers:highs", "tikhonov"): "HiGHS stops at stationarity ~3e-5 on a curvature of 1e-2: the dual check "

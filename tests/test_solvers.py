@@ -180,6 +180,7 @@ CERTIFIES_INFEASIBILITY = {
     "casadi:proxqp": "'PROXQP_PRIMAL_INFEASIBLE'",
     "qpsolvers:piqp": "'PIQP_PRIMAL_INFEASIBLE'",
     "qpsolvers:scs": "SCS exit flag -2, 'infeasible'",
+    "daqp": "DAQP exit flag -1, read from daqp.Model's solve",
     "qpsolvers:daqp": "DAQP exit flag -1 (qpsolvers drops it; the adapter asks daqp.solve for it)",
     "casadi:daqp": "DAQP exit flag -1 (CasADi 3.8 reports only the bare number)",
     "casadi:qpoases": "'Initial QP could not be solved due to infeasibility!'",
@@ -297,7 +298,7 @@ def test_bad_arguments_are_refused():
 
 def test_available_solvers_and_tables():
     assert SOLVERS[0] == "osqp"
-    assert all(s == "osqp" or s.split(":")[0] in ("qpsolvers", "casadi") for s in SOLVERS)
+    assert all(s in ("osqp", "daqp") or s.split(":")[0] in ("qpsolvers", "casadi") for s in SOLVERS)
     assert "qpsolvers:osqp" in SOLVERS  # a test dependency: qpsolvers with OSQP is always there
     for name in SOLVERS:  # every installed solver is characterised, none falls back to the loose default
         assert name in EXPECTED_ACCURACY, f"add {name} to EXPECTED_ACCURACY with a reason"

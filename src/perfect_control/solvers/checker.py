@@ -41,6 +41,8 @@ _sqrt = math.sqrt
 #: as CSR in the per-step checks.
 _DENSE_PRODUCT_MAX = 20_000
 _SPARSE_DENSITY = 0.1
+#: Up to this many entries a vector's largest entry is taken through a Python list (cheaper than numpy there).
+_LIST_MAX = 64
 
 
 class AnswerChecker:
@@ -141,8 +143,18 @@ class AnswerChecker:
         self.l_clipped = np.maximum(self.l, -BOUND_CLIP)
         self.u_clipped = np.minimum(self.u, BOUND_CLIP)
         m, n = self.A.shape
-        # [A, 0; P, A'] [z; y] = [Az; Pz + A'y]: the per-step path's one product (rows of r first)
-        self._K = np.ascontiguousarray(np.block([[self.P, self.A.T], [self.A, np.zeros((m, m))]]))
+        # [P, A'; A, 0; -A, 0] [z; y] = [Pz + A'y; Az; -Az]: the per-step path's one product (plus the offset
+        # [q; -u; l], kept by take), unless A is large and sparse (a condensed MPC's bounds, A = I): then P
+        # dense and A as CSR
+        sparse_A = self.A.size > _DENSE_PRODUCT_MAX and np.count_nonzero(self.A) <= _SPARSE_DENSITY * self.A.size
+        self._K = None
+        if sparse_A:
+            self._A_csr = sp.csr_matrix(self.A)
+            self._At_csr = sp.csr_matrix(self.A.T)
+        else:
+            zeros = np.zeros((m, m))
+            self._K = np.ascontiguousarray(np.block([[self.P, self.A.T], [self.A, zeros], [-self.A, zeros]]))
+        self._offset = np.concatenate((self.q, -self.u_clipped, self.l_clipped))
         self._row_norms = np.linalg.norm(self.A, axis=1)
         self._sqrt_nz = math.sqrt(max(problem.n_variables, 1))
         self._rounding, self._P_norm, self._At_norm = rounding_constants(self.P, self.A)
@@ -163,16 +175,20 @@ class AnswerChecker:
         for an absent side: what OSQP is given, and what keeps ``0 x inf``
         out of the complementarity term.
         """
+        n = self.q.size
         if q is not None:
             self.q = q
             self._q_norm = math.sqrt(q.dot(q))  # for the rounding floor; NaN stays NaN
+            self._offset[:n] = q
         if l is not None:
             self.l = l
             self.l_clipped = np.maximum(l, -BOUND_CLIP)
+            self._offset[n + l.size :] = self.l_clipped
             self._bounds_changed = True
         if u is not None:
             self.u = u
             self.u_clipped = np.minimum(u, BOUND_CLIP)
+            np.negative(self.u_clipped, out=self._offset[n : n + u.size])
             self._bounds_changed = True
 
     # ------------------------------------------------------------------ curvature
@@ -283,46 +299,59 @@ class AnswerChecker:
         against ``sqrt(m)`` floors), the curvature ``mu`` is positive, and
         ``(||r||_2 + sqrt(nz) delta) / mu`` (``delta`` the rounding floor,
         :func:`~perfect_control.solvers.checks.residual_floor`) plus the
-        complementarity term is at most ``dual_tolerance``. NaN or inf
-        anywhere gives ``None``. The figures returned (for the record) are
+        complementarity term is at most ``dual_tolerance``; that term is
+        first bounded by the largest gap ``g_i`` of a row with ``y_i != 0``
+        (each row's term is a minimum that includes ``g_i``; for an
+        active-set answer, whose multipliers vanish off its working set, it
+        is the rounding of the active rows), and computed only when that bound
+        is too loose. NaN or inf anywhere gives ``None``. The figures returned (for the record) are
         the largest violation and ``||r||_inf``.
         """
         n, m = z.size, y.size
-        if m:  # one product gives P z + A'y and A z: [P, A'; A, 0] [z; y]
-            w = self._K.dot(np.concatenate((z, y)))
-            r, Az = w[:n], w[n:]
-        else:
-            r, Az = self.P.dot(z), self.A.dot(z)
-        l = self.l
-        equalities = l is self.u  # every row an equality (one array, as the one-step plans pass)
-        if equalities:
-            e = Az - l
-        else:
-            e = np.maximum(l - Az, Az - self.u)
-            np.maximum(e, 0.0, out=e)
+        equalities = self.l is self.u  # every row an equality (one array, as the one-step plans pass)
+        if self._K is not None:  # one product: [P, A'; A, 0; -A, 0] [z; y] + [q; -u; l] = [r; Az - u; l - Az]
+            w = self._K.dot(np.concatenate((z, y)) if m else z)
+            zPz = z.dot(w[:n]) - (w[n : n + m].dot(y) if m else 0.0)  # z'(Pz + A'y) - (Az)'y
+            w += self._offset
+            r, above, below = w[:n], w[n : n + m], w[n + m :]
+        else:  # a large, sparse A: P dense, A and A' as CSR
+            r = self.P.dot(z)
+            r += self._At_csr.dot(y)
+            Az = self._A_csr.dot(z)
+            zPz = z.dot(r) - Az.dot(y)
+            r += self.q
+            above, below = Az - self.u_clipped, self.l_clipped - Az
         zz = z.dot(z)
         z_norm = _sqrt(zz)
         floor = self._violation_factor * z_norm  # violation_floor(||z||), see checks
-        if not e.dot(e) <= e.size * floor * floor:  # rounding only; also NaN / inf
-            return None
+        high, low = (above.max(), below.max()) if m else (0.0, 0.0)  # the largest violations
+        worst = high if high > low else low
+        if not (high <= floor and low <= floor):  # beyond the floor in a row, or NaN: the root-mean-square test
+            e = np.maximum(above, below)
+            np.maximum(e, 0.0, out=e)
+            if not e.dot(e) <= e.size * floor * floor:  # rounding only; also NaN / inf
+                return None
+            worst = float(e.max())
         mu = self._mu if (self._mu is not None and not self._bounds_changed) else self.curvature()
         if not mu > 0.0:  # singular P, or not computed
             return None
         q_norm = self._q_norm
-        if q_norm:
-            r += self.q
         y_norm = _sqrt(y.dot(y)) if m else 0.0
         delta = self._rounding * (self._P_norm * z_norm + q_norm + self._At_norm * y_norm)  # residual_floor
         dtol = self.dual_tolerance
         estimate = (_sqrt(r.dot(r)) + self._sqrt_nz * delta) / mu
         if not equalities and m and estimate <= dtol:
-            estimate += self._complementarity(z, y, mu)
+            # The complementarity term is at most the largest gap g_i of a row with y_i != 0 (each row's term
+            # is a min that includes g_i): a few vector operations, exact for an active-set answer, whose
+            # multipliers vanish off its working set. Only if that bound is too loose the term itself is paid.
+            gap = -min((above * (y > 0)).min(), (below * (y < 0)).min())
+            bound = estimate + (gap if gap > 0.0 else 0.0)
+            estimate = bound if bound <= dtol else estimate + self._complementarity(z, y, mu)
         if not estimate <= dtol:  # also NaN
             return None
-        violation = max(map(abs, e.tolist())) if e.size else 0.0  # finite here: e'e was
-        stationarity = max(map(abs, r.tolist())) if n else 0.0
-        zPz = zz if self._P_identity else z.dot(self.P.dot(z))
-        return estimate, violation, stationarity, 0.5 * zPz + (self.q.dot(z) if q_norm else 0.0)
+        violation = worst if worst > 0.0 else 0.0
+        stationarity = (max(map(abs, r.tolist())) if n <= _LIST_MAX else float(np.abs(r).max())) if n else 0.0
+        return estimate, violation, stationarity, 0.5 * (zz if self._P_identity else zPz) + self.q.dot(z)
 
     def refine(self, z: np.ndarray, y: np.ndarray) -> KKTPoint | None:
         """:func:`~perfect_control.solvers.kkt.refine_on_active_set` on the current data and tolerances."""

@@ -243,7 +243,7 @@ class DAQPSolver(QPSolver):
                 f"{self.name} refused the data of this solve: q holds NaN or inf (the step's data overflowed: "
                 "rescale the plant's units)."
             )
-        if l is not None or u is not None:
+        if (l is not None or u is not None) and self._order.size:  # (no row: nothing to update)
             upper, lower = self._bounds()
             eq = upper == lower
             if (eq != self._eq).any():  # another pattern of equality rows: a new sense (a cold working set)
