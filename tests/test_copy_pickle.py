@@ -218,7 +218,7 @@ def test_copy_answers_as_the_original(plant_name, controller, mode, phase):
 
 def test_osqp_copy_after_steps_says_it_restarted():
     plant, x0 = paper_example("C")
-    ctrl = OneStepQP(plant)
+    ctrl = OneStepQP(plant, solver="osqp")
     ctrl.control(x0)
     clone = pickle.loads(pickle.dumps(ctrl))
     (solver,) = clone.solvers

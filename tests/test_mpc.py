@@ -151,7 +151,8 @@ def test_last_record_is_the_record_of_the_last_solve_failed_ones_included():
     assert mpc.last_record is None
     mpc.control(0.01 * x0)
     good = mpc.last_plan
-    assert mpc.last_record is good.record and mpc.last_record.success and mpc.last_record.solver == "osqp"
+    # solver="auto" (the default) gives this small condensed QP to DAQP; the record names it
+    assert mpc.last_record is good.record and mpc.last_record.success and mpc.last_record.solver == "daqp"
     with pytest.raises(InfeasibleError) as info:
         mpc.control(20 * x0)
     assert mpc.last_record is info.value.record and not mpc.last_record.success
@@ -335,7 +336,7 @@ def test_auto_rule_prefers_fewer_nonzeros():
     assert choose_formulation(plant, 20, w, b)[0] == "sparse"
     big = Plant(0.5 * np.eye(12), np.ones((12, 2)), np.ones((1, 12)))  # many states, few inputs
     assert choose_formulation(big, 10, mpc_weights(big), mpc_bounds(big))[0] == "condensed"
-    assert MPC(plant, 20, R=1e-3).formulation == "sparse"
+    assert MPC(plant, 20, R=1e-3, solver="osqp").formulation == "sparse"  # the OSQP model's choice
 
 
 def test_solver_is_set_up_once_and_only_vectors_are_updated(monkeypatch):
@@ -364,7 +365,7 @@ def test_solver_is_set_up_once_and_only_vectors_are_updated(monkeypatch):
     monkeypatch.setattr(solvers, "make_solver", spy_make)
     monkeypatch.setattr(osqp.OSQP, "setup", spy_setup)
     plant, x0 = paper_example("C")
-    mpc = MPC(plant, 10, R=1e-3, u_min=-0.05, u_max=0.05)
+    mpc = MPC(plant, 10, R=1e-3, u_min=-0.05, u_max=0.05, solver="osqp")
     simulate(plant, mpc, x0, 12)
     assert len(made) == 1 and setups == [True]  # set up once, warm started
     assert len(solves) == 12 and all(kw == ["l", "q", "u"] and not a for a, kw in solves)
@@ -372,7 +373,7 @@ def test_solver_is_set_up_once_and_only_vectors_are_updated(monkeypatch):
     # problem is feasible (soft_stages="auto"), two with soft_stages="always"
     for stages, per_step in (("auto", 1), ("always", 2)):
         made.clear(), solves.clear(), setups.clear()
-        soft = MPC(plant, 10, R=1e-3, u_min=-0.05, u_max=0.05, y_min=-1, y_max=1, soft_stages=stages)
+        soft = MPC(plant, 10, R=1e-3, u_min=-0.05, u_max=0.05, y_min=-1, y_max=1, soft_stages=stages, solver="osqp")
         simulate(plant, soft, x0, 12)
         assert len(made) == 2 and len(setups) == 2 and len(solves) == 12 * per_step
 

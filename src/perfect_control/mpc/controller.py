@@ -62,7 +62,6 @@ import numpy as np
 
 from .._validation import as_positive_int, as_preview, as_solver_options
 from ..core._budget import mpc_bytes, require_memory
-from ..core.inverses import numerical_rank, rank_rule
 from ..core.plant import Plant, as_plant
 from ..errors import InfeasibleError, InvalidParameterError, SolverError
 from ..qp.prediction import PredictionModel
@@ -74,13 +73,14 @@ from .problem import (
     MPCQP,
     condensed_qp,
     default_variant,
-    input_hessian,
     mpc_bounds,
     mpc_weights,
     sparse_qp,
 )
 from .settings import describe_weight
+from .step_data import FastTheta
 from .targets import TARGETS, SteadyStateTarget, as_input_target, input_target_q
+from .uniqueness import check_unique_minimiser
 
 __all__ = ["MPC", "MPCPlan", "choose_formulation"]
 
@@ -156,8 +156,17 @@ class MPC:
     formulation:
         ``"condensed"``, ``"sparse"`` or ``"auto"`` (see :func:`choose_formulation`).
     solver:
-        A name for :func:`perfect_control.solvers.make_solver`: ``"osqp"``
-        (default), ``"qpsolvers:<name>"``, ``"casadi:<plugin>"``. A solver that
+        A name for :func:`perfect_control.solvers.make_solver`: ``"auto"``
+        (default), ``"osqp"``, ``"daqp"``, ``"qpsolvers:<name>"``, ``"casadi:<plugin>"``.
+        ``"auto"`` gives each QP of the controller the solver of
+        :func:`~perfect_control.solvers.selection.choose_solver`: DAQP, an
+        active-set solver warm started from the last working set, for a
+        condensed QP of at most 1000 variables with a positive definite
+        Hessian (with ``formulation="auto"`` such a QP is condensed), OSQP
+        otherwise (larger QPs, and the least-violation stage of prioritised soft
+        bounds, whose Hessian is singular). The solvers in use are
+        :attr:`solver` ``.name``, :meth:`settings` ``["solvers"]`` and every record's
+        ``solver``. A solver that
         needs a positive definite ``P`` (quadprog) needs ``formulation="condensed"``
         (the sparse QP's Hessian is singular in the states when ``rank C < n``).
     solver_options:
@@ -248,7 +257,7 @@ class MPC:
         output_constraints: str = "soft",
         soft_weight: float = DEFAULT_SOFT_WEIGHT,
         formulation: str = "auto",
-        solver: str = "osqp",
+        solver: str = "auto",
         solver_options: dict[str, Any] | None = None,
         verbose: bool = False,
         terminal_weight=None,
@@ -293,7 +302,7 @@ class MPC:
         self._check_unique_minimiser()
         w, b = self.weights, self.bounds
         if formulation == "auto":
-            _, self.qp = choose_formulation(plant, N, w, b)
+            _, self.qp = choose_formulation(plant, N, w, b, solver)
         elif formulation == "condensed":
             self.qp = condensed_qp(self._model(), w, b)
         elif formulation == "sparse":
@@ -328,6 +337,7 @@ class MPC:
         self._u_last = np.zeros(plant.nu)
         self._zero_ref = np.zeros((N, plant.ny))
         self._zero_ref.setflags(write=False)
+        self._fast_theta = FastTheta(plant, N, self._zero_ref, self.qp.theta_slices[2])
 
     # ------------------------------------------------------------ construction checks
     def _model(self) -> PredictionModel:
@@ -337,37 +347,9 @@ class MPC:
         return self._prediction
 
     def _check_unique_minimiser(self) -> None:
-        """Refuse a cost whose Hessian in ``U`` is singular, by the package's rank rule relative to its data.
-
-        ``H = 2 (Gamma' Q_N Gamma + R_N + D' Rd_N D)`` is computed from ``C``,
-        ``A^p`` and ``B``; its rounding is of the order of
-        ``eps (||Q|| g^2 + ||R|| + 4 ||R_delta||)`` with
-        ``g = ||C|| ||B|| sum_{p < N} ||A^p||`` (a bound of ``||Gamma||`` from
-        its blocks ``C A^p B``), whatever ``||H||`` is. The threshold is
-        relative to that (:func:`~perfect_control.core.inverses.rank_rule`),
-        as ``rank CB`` is decided relative to ``||C|| ||B||``: a ``C B`` that
-        is zero to rounding makes ``H`` singular here instead of an
-        ill-posed QP of curvature ``1e-32``.
-        """
-        w, nu, plant = self.weights, self.plant.nu, self.plant
-        if numerical_rank(w.R) == nu or numerical_rank(w.R_delta) == nu:
-            return  # R > 0, or R_delta > 0 (the rate operator is invertible): positive definite
-        H = input_hessian(self._model().Gamma, w, self.horizon)
-        power, powers = np.eye(plant.n), 0.0
-        for _ in range(self.horizon):
-            powers += float(np.linalg.norm(power, 2))
-            power = power @ plant.A
-        g = float(np.linalg.norm(plant.C, 2)) * float(np.linalg.norm(plant.B, 2)) * powers
-        norm = lambda W: float(np.linalg.norm(W, 2))  # noqa: E731
-        scale = 2.0 * (norm(w.Q) * g * g + norm(w.R) + 4.0 * norm(w.R_delta))
-        r = rank_rule(H, scale, name="the MPC cost's Hessian in U").rank
-        if r < H.shape[0]:
-            raise InvalidParameterError(
-                f"the MPC cost is not strictly convex in the inputs: its Hessian (size {H.shape[0]}) has rank "
-                f"{r}, so the minimiser is not unique and solvers would return different inputs. "
-                "Add a small input weight (R=1e-6) or rate weight (R_delta=...), or, for the paper's "
-                "one-step problem, use perfect_control.mpc.relations.minimum_norm_limit (the minimum-norm tie-break)."
-            )
+        """Refuse a cost whose Hessian in ``U`` is singular
+        (:func:`~perfect_control.mpc.uniqueness.check_unique_minimiser`)."""
+        check_unique_minimiser(self.plant, self.weights, self.horizon, lambda: self._model().Gamma)
 
     # ------------------------------------------------------------ properties
     @property
@@ -465,15 +447,22 @@ class MPC:
         SolverError
             The solver failed or was inaccurate; ``error.record`` says how.
         """
-        p = self.plant
-        x = p.check_state(x)
-        up = p.check_history(u_past)
-        r = self._reference(y_ref)
-        prev = self._previous_input(up, u_prev)
         qp = self.qp
-        theta = qp.theta(x, up, r, prev)
-        U_ref = self._input_target(r, u_ref, self.k if k is None else as_positive_int(k, "k", minimum=0))
-        dq = None if U_ref is None else input_target_q(self.weights.R, U_ref, qp.problem.P.shape[0])
+        fast = self._fast_theta(x, u_past, y_ref, self._u_last) if u_prev is None else None
+        if fast is not None:  # plain float arrays of the exact shapes (see mpc.step_data)
+            theta, r, prev = fast
+        else:
+            p = self.plant
+            x = p.check_state(x)
+            up = p.check_history(u_past)
+            r = self._reference(y_ref)
+            prev = self._previous_input(up, u_prev)
+            theta = qp.theta(x, up, r, prev)
+        if u_ref is None and self.u_ref is None and self._targets is None:
+            U_ref = dq = None
+        else:
+            U_ref = self._input_target(r, u_ref, self.k if k is None else as_positive_int(k, "k", minimum=0))
+            dq = None if U_ref is None else input_target_q(self.weights.R, U_ref, qp.problem.P.shape[0])
         first = None
         try:
             sol = self._hard_first(theta, dq) if self.violation_qp is not None else None
@@ -579,9 +568,17 @@ class MPC:
             "soft_stages": self.soft_stages,
             "formulation": self.formulation,
             "solver": self.solver_name,
+            "solvers": self._solvers_in_use(),
             "target": self.target,
             "u_ref": None if self.u_ref is None else _describe_target(self.u_ref),
         }
+
+    def _solvers_in_use(self) -> dict[str, str]:
+        """The solver of each QP (``"auto"`` resolved): ``{"cost": ..., "least_violation": ...}``."""
+        used = {"cost": self.solver.name}
+        if self.violation_solver is not None:
+            used["least_violation"] = self.violation_solver.name
+        return used
 
     def __repr__(self) -> str:
         w = self.weights
@@ -589,6 +586,8 @@ class MPC:
         return (
             f"MPC({self.plant!r}, horizon={self.horizon}, Q={describe_weight(w.Q)}, R={describe_weight(w.R)}, "
             f"R_delta={describe_weight(w.R_delta)}, terminal_weight={terminal}, formulation={self.formulation!r}, "
-            f"solver={self.solver_name!r})"
+            f"solver={self.solver_name!r}"
+            + (f" ({', '.join(sorted(set(self._solvers_in_use().values())))})" if self.solver_name == "auto" else "")
+            + ")"
         )
 

@@ -17,7 +17,7 @@ from ..core.plant import Plant
 from ..qp.prediction import PredictionModel
 from .problem import MPCQP, MPCBounds, MPCWeights, condensed_qp, default_variant, input_hessian, sparse_qp
 
-__all__ = ["choose_formulation", "formulation_costs", "COST_CONSTANTS"]
+__all__ = ["choose_formulation", "formulation_costs", "condensed_variables", "COST_CONSTANTS"]
 
 #: Seconds per unit of work, calibrated on the grid of ``benchmarks/auto_formulation.py``:
 #: ``fixed`` per step, ``iteration`` per entry of the factor ``L`` and of the KKT matrix per ADMM
@@ -146,7 +146,19 @@ def formulation_costs(
     return {"condensed": t_cond, "sparse": t_sparse}
 
 
-def choose_formulation(plant: Plant, horizon: int, weights: MPCWeights, bounds: MPCBounds) -> tuple[str, MPCQP]:
+def condensed_variables(plant: Plant, horizon: int, bounds: MPCBounds) -> int:
+    """The variables of the condensed QP: ``N nu`` inputs, plus one slack per bounded (step, output) pair of
+    the exact-penalty soft bounds (a finite ``soft_weight``)."""
+    slacks = 0
+    if default_variant(bounds) == "penalty":
+        lo, hi = bounds.output_bound_arrays(horizon)
+        slacks = int(np.count_nonzero(np.isfinite(lo) | np.isfinite(hi)))
+    return horizon * plant.nu + slacks
+
+
+def choose_formulation(
+    plant: Plant, horizon: int, weights: MPCWeights, bounds: MPCBounds, solver: str = "osqp"
+) -> tuple[str, MPCQP]:
     """The rule of ``formulation="auto"``: the smaller predicted OSQP step time wins, ties to condensed.
 
     The model of one closed-loop step of a formulation is
@@ -183,8 +195,20 @@ def choose_formulation(plant: Plant, horizon: int, weights: MPCWeights, bounds: 
     numpy) is computed only when the condensed QP would win without it, and
     the condensed QP is built only when it is chosen.
 
+    With ``solver="auto"`` (the default of :class:`~perfect_control.mpc.controller.MPC`) the
+    condensed QP is chosen whenever it has at most
+    :data:`~perfect_control.solvers.selection.DAQP_MAX_VARIABLES` variables
+    (:func:`condensed_variables`): its dense Hessian is factorised once by the
+    active-set solver DAQP, whose warm-started step costs far less than either
+    OSQP formulation (see :mod:`perfect_control.solvers.selection`); larger
+    problems follow the OSQP model above, and get OSQP.
+
     Returns the chosen name and its QP (the variant of :func:`default_variant`).
     """
+    from ..solvers.selection import AUTO, DAQP_MAX_VARIABLES
+
+    if solver == AUTO and condensed_variables(plant, horizon, bounds) <= DAQP_MAX_VARIABLES:
+        return "condensed", condensed_qp(PredictionModel(plant, horizon), weights, bounds)
     sparse = sparse_qp(plant, horizon, weights, bounds)
     costs = formulation_costs(plant, horizon, weights, bounds, sparse=sparse)
     if costs["condensed"] <= costs["sparse"]:

@@ -115,8 +115,13 @@ class OneStepQP:
         ``"min-norm"`` (default), ``"normal-equations"``, ``"tikhonov"`` or
         ``"least-squares"``; see :mod:`perfect_control.qp.one_step_problem`.
     solver:
-        A name from :func:`~perfect_control.solvers.available_solvers`:
-        ``"osqp"``, ``"qpsolvers:<name>"``, ``"casadi:<plugin>"``.
+        ``"auto"`` (default) or a name from :func:`~perfect_control.solvers.available_solvers`:
+        ``"osqp"``, ``"daqp"``, ``"qpsolvers:<name>"``, ``"casadi:<plugin>"``. ``"auto"`` gives
+        each stage the solver of :func:`~perfect_control.solvers.selection.choose_solver`:
+        DAQP for a stage with a positive definite Hessian (the min-norm, normal-equations and
+        Tikhonov QPs, the second stage of the bounded min-norm pair), OSQP for a singular one
+        (least squares, the first stage of the bounded pair); :attr:`solver_names` and the
+        records' ``solver`` say which ran.
     u_min, u_max:
         Input bounds: ``None``, a scalar, or a length-nu vector; ``-inf`` /
         ``inf`` for a missing side. With bounds, ``"min-norm"`` and
@@ -182,7 +187,7 @@ class OneStepQP:
         self,
         plant: Plant,
         formulation: str = "min-norm",
-        solver: str = "osqp",
+        solver: str = "auto",
         u_min=None,
         u_max=None,
         solver_options: dict | None = None,
@@ -199,6 +204,8 @@ class OneStepQP:
         self.solvers: tuple[QPSolver, ...] = tuple(
             make_solver(solver, stage.problem, options, verbose) for stage in self.problem.stages
         )
+        #: The solver of each stage (``"auto"`` resolved).
+        self.solver_names: tuple[str, ...] = tuple(s.name for s in self.solvers)
         self._updates = tuple(stage.updates for stage in self.problem.stages)
         self.keep_history, self.history = _history(keep_history)
         self.last_records: tuple[SolveRecord, ...] = ()
@@ -316,4 +323,7 @@ class OneStepQP:
 
     def __repr__(self) -> str:
         bounds = ", bounded" if self._bounded else ""
-        return f"OneStepQP({self.plant!r}, formulation={self.formulation!r}, solver={self.solver_name!r}{bounds})"
+        used = f" ({', '.join(self.solver_names)})" if self.solver_name == "auto" else ""
+        return (
+            f"OneStepQP({self.plant!r}, formulation={self.formulation!r}, solver={self.solver_name!r}{used}{bounds})"
+        )

@@ -15,6 +15,9 @@ Solver names:
 - ``"daqp"``: DAQP's own ``daqp.Model``, the dense Hessian factorised once,
   ``update`` of the changed vectors and the working set kept between solves
   (:mod:`~perfect_control.solvers.daqp_solver`);
+- ``"auto"``: ``"daqp"`` for a small or medium QP with a positive definite
+  Hessian, ``"osqp"`` otherwise (:func:`~perfect_control.solvers.selection.choose_solver`;
+  the solver set up names itself in its records);
 - ``"qpsolvers:<name>"``: a backend of qpsolvers, solved afresh each call
   (:mod:`~perfect_control.solvers.qpsolvers_solver`);
 - ``"casadi:<plugin>"``: a CasADi conic plugin
@@ -53,6 +56,7 @@ from .contract import (
 from .daqp_solver import DAQP_DEFAULTS, DAQPSolver
 from .osqp_solver import OSQP_DEFAULTS, OSQP_FIRST_PASS, OSQPSolver
 from .qpsolvers_solver import QpsolversSolver
+from .selection import AUTO, DAQP_MAX_VARIABLES, SolverChoice, choose_solver
 
 __all__ = [
     "make_solver",
@@ -66,6 +70,10 @@ __all__ = [
     "OSQP_DEFAULTS",
     "DAQP_DEFAULTS",
     "OSQP_FIRST_PASS",
+    "AUTO",
+    "DAQP_MAX_VARIABLES",
+    "SolverChoice",
+    "choose_solver",
     "QPProblem",
     "QPSolution",
     "QPSolver",
@@ -140,7 +148,8 @@ def _available() -> tuple[str, ...]:
 
 
 def available_solvers() -> list[str]:
-    """Names accepted by :func:`make_solver` on this machine: ``"osqp"``, ``"daqp"``, ``"qpsolvers:*"``, ``"casadi:*"``."""
+    """Names accepted by :func:`make_solver` here: ``"osqp"``, ``"daqp"``, ``"qpsolvers:*"``, ``"casadi:*"``
+    (and ``"auto"``, which picks one of the first two)."""
     return list(_available())
 
 
@@ -151,7 +160,9 @@ def make_solver(name: str, problem: QPProblem, options: dict | None = None, verb
     ----------
     name:
         ``"osqp"``, ``"daqp"``, ``"qpsolvers:<backend>"`` or ``"casadi:<plugin>"``; see
-        :func:`available_solvers`.
+        :func:`available_solvers`. ``"auto"`` picks ``"daqp"`` or ``"osqp"`` for this problem
+        (:func:`~perfect_control.solvers.selection.choose_solver`); it takes no solver options
+        beyond the two tolerances.
     problem:
         The QP; its ``P`` and ``A`` are fixed from now on, its vectors are
         the starting ones (``solve(q, l, u)`` replaces them).
@@ -190,6 +201,13 @@ def make_solver(name: str, problem: QPProblem, options: dict | None = None, verb
     }
     tols["verbose"] = verbose
     family, _, backend = name.partition(":")
+    if name == AUTO:
+        if opts:
+            raise InvalidParameterError(
+                f"solver 'auto' takes no solver options ({', '.join(map(repr, opts))} given): they belong to one "
+                "solver; name it (solver='osqp' or 'daqp') to pass its options."
+            )
+        name = choose_solver(problem).name
     if name == "osqp":
         return OSQPSolver(problem, opts, **tols)
     if name == "daqp":

@@ -272,7 +272,7 @@ class DAQPSolver(QPSolver):
                 estimate, violation, stationarity, objective = accepted
                 record = SolveRecord(
                     self.name, "optimal", True, info["iterations"], objective, violation, stationarity,
-                    _clock() - t0, info, estimate, "",
+                    _clock() - t0, {"exitflag": flag, "solve_time": info["solve_time"]}, estimate, "",
                 )  # fmt: skip
                 return QPSolution(z, y, record)
         status = f"DAQP exit flag {flag} ({exit_text(DAQP_EXIT_FLAGS, flag)})"
@@ -287,7 +287,7 @@ class DAQPSolver(QPSolver):
             iterations=info["iterations"],
             solve_time=elapsed,
             infeasible=flag == DAQP_INFEASIBLE,
-            raw=info,
+            raw={"exitflag": flag, "solve_time": info["solve_time"]},
         )
 
     def _duals(self, lam: np.ndarray) -> np.ndarray:

@@ -1,0 +1,75 @@
+"""The rule of ``solver="auto"``: an active-set solver (DAQP) for small and medium dense QPs, OSQP otherwise.
+
+The per-step cost of the two solvers scales differently. DAQP keeps the
+factorisation of the dense Hessian and the working set between solves: a step
+whose active set changes by a few rows costs a few rank-one updates of a dense
+factor, ``O(nz^2)`` each, and its answer is exact on its working set, which
+the package certifies in a few matrix-vector products. OSQP factorises the
+sparse KKT matrix once and runs ADMM iterations plus a polish per step, which
+pays only when the QP is large and sparse. The rule
+(:func:`choose_solver`) therefore gives a QP to ``"daqp"`` when
+
+- it has at most :data:`DAQP_MAX_VARIABLES` variables (a dense ``nz x nz``
+  Hessian the active-set updates work on), and
+- its Hessian is positive definite (a Cholesky factorisation of ``P``
+  succeeds and its smallest pivot is above rounding, ``nz eps ||P||``):
+  DAQP needs that for a unique answer; on a positive semidefinite Hessian
+  (a one-step QP's least-squares stage, the least-violation stage of
+  prioritised soft output bounds) its proximal iterations can report an
+  unbounded problem, and the checks can then certify only the part of the
+  answer every minimiser shares;
+
+and to ``"osqp"`` otherwise. Each choice comes with its reason
+(:class:`SolverChoice`), which controllers put in their :meth:`settings`
+and records carry as their ``solver``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .contract import QPProblem
+
+__all__ = ["AUTO", "DAQP_MAX_VARIABLES", "SolverChoice", "choose_solver"]
+
+#: The name that asks for the rule.
+AUTO = "auto"
+
+#: Largest QP (variables) given to DAQP by ``solver="auto"``: a dense Hessian of 10^6 entries (8 MB), the
+#: size of a condensed MPC with N nu = 1000 (e.g. N = 100, nu = 10); beyond it a sparse formulation with
+#: OSQP scales better.
+DAQP_MAX_VARIABLES = 1000
+
+
+@dataclass(frozen=True)
+class SolverChoice:
+    """The solver ``solver="auto"`` picked for one QP, and why."""
+
+    name: str
+    reason: str
+
+
+def _positive_definite(P: np.ndarray) -> bool:
+    """Whether a Cholesky factorisation of the symmetric ``P`` succeeds with pivots above rounding."""
+    n = P.shape[0]
+    if n == 0:
+        return True
+    H = 0.5 * (P + P.T)
+    try:
+        L = np.linalg.cholesky(H)
+    except np.linalg.LinAlgError:
+        return False
+    scale = float(np.abs(H).sum(axis=1).max())
+    return bool(np.diag(L).min() ** 2 > n * np.finfo(np.float64).eps * scale)
+
+
+def choose_solver(problem: QPProblem) -> SolverChoice:
+    """The solver for ``problem`` by the rule of the module docstring: ``"daqp"`` or ``"osqp"``."""
+    n = problem.n_variables
+    if n > DAQP_MAX_VARIABLES:
+        return SolverChoice("osqp", f"{n} variables > {DAQP_MAX_VARIABLES}: a sparse solver scales better")
+    if not _positive_definite(problem.P.toarray()):
+        return SolverChoice("osqp", "the Hessian is only positive semidefinite: DAQP needs it positive definite")
+    return SolverChoice("daqp", f"{n} variables <= {DAQP_MAX_VARIABLES}, positive definite Hessian: active set")
