@@ -594,7 +594,7 @@ def test_the_first_pass_cuts_the_iterations_of_example_c_mpc_with_the_same_input
     with the one-pass controller (both are checked against the same tolerance)."""
     plant, x0 = paper_example("C")
     rng = np.random.default_rng(4)
-    kwargs = dict(Q=1.0, R=1e-3, R_delta=0.0, u_min=-0.05, u_max=0.05, formulation="sparse")
+    kwargs = dict(Q=1.0, R=1e-3, R_delta=0.0, u_min=-0.05, u_max=0.05, formulation="sparse", solver="osqp")
     two, one = MPC(plant, 20, **kwargs), MPC(plant, 20, solver_options={"first_pass": False}, **kwargs)
     counts = {"two": 0, "one": 0}
     x, u_hist = np.array(x0, dtype=float), np.zeros((plant.delay - 1, plant.nu))

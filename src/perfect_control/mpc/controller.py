@@ -497,7 +497,7 @@ class MPC:
             ) from None
         self._last_record = sol.record
         z = sol.z
-        plan = MPCPlan(
+        plan = MPCPlan._of(
             u=qp.inputs(z),
             record=sol.record,
             y_ref=r,

@@ -58,6 +58,14 @@ class MPCPlan:
     u_target: np.ndarray | None = None
     settings: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
 
+    @classmethod
+    def _of(cls, **fields_: Any) -> MPCPlan:
+        """A plan from all its fields, without the frozen dataclass's ``object.__setattr__`` per field (the
+        per-step path of :meth:`~perfect_control.mpc.controller.MPC.plan`; the same object as ``MPCPlan(...)``)."""
+        plan = object.__new__(cls)
+        plan.__dict__.update(fields_)
+        return plan
+
     @property
     def horizon(self) -> int:
         """N."""

@@ -36,6 +36,7 @@ from .kkt import KKTPoint, refine_on_active_set
 __all__ = ["Assessment", "AnswerChecker"]
 
 _sqrt = math.sqrt
+_max = np.maximum.reduce
 
 #: Above this many entries a sparse block of ``A`` (density at most :data:`_SPARSE_DENSITY`) is multiplied
 #: as CSR in the per-step checks.
@@ -288,7 +289,9 @@ class AnswerChecker:
         return r_inf, r2, self._complementarity(z, y, mu)
 
     # ------------------------------------------------------------------ the checks
-    def quick_accept(self, z: np.ndarray, y: np.ndarray) -> tuple[float, float, float, float] | None:
+    def quick_accept(
+        self, z: np.ndarray, y: np.ndarray, objective: float | None = None
+    ) -> tuple[float, float, float, float] | None:
         """The per-step path of :meth:`assess`: ``(estimate, violation, stationarity, objective)`` if a cheap bound
         accepts ``(z, y)``, else ``None`` (the answer then goes to :meth:`assess`, which may still accept it).
 
@@ -305,26 +308,32 @@ class AnswerChecker:
         active-set answer, whose multipliers vanish off its working set, it
         is the rounding of the active rows), and computed only when that bound
         is too loose. NaN or inf anywhere gives ``None``. The figures returned (for the record) are
-        the largest violation and ``||r||_inf``.
+        the largest violation and ``||r||_inf``; the objective is computed
+        from the point unless the solver's own value at that point is given
+        (``objective``: DAQP's, which is not evidence and is not used in any test).
         """
         n, m = z.size, y.size
+        zz = z.dot(z)
         equalities = self.l is self.u  # every row an equality (one array, as the one-step plans pass)
         if self._K is not None:  # one product: [P, A'; A, 0; -A, 0] [z; y] + [q; -u; l] = [r; Az - u; l - Az]
             w = self._K.dot(np.concatenate((z, y)) if m else z)
-            zPz = z.dot(w[:n]) - (w[n : n + m].dot(y) if m else 0.0)  # z'(Pz + A'y) - (Az)'y
+            if objective is None:  # z'Pz = z'(Pz + A'y) - (Az)'y
+                zPz = zz if self._P_identity else z.dot(w[:n]) - (w[n : n + m].dot(y) if m else 0.0)
             w += self._offset
             r, above, below = w[:n], w[n : n + m], w[n + m :]
         else:  # a large, sparse A: P dense, A and A' as CSR
             r = self.P.dot(z)
             r += self._At_csr.dot(y)
             Az = self._A_csr.dot(z)
-            zPz = z.dot(r) - Az.dot(y)
+            zPz = z.dot(r) - Az.dot(y)  # computed here: a few products against the sparse ones
             r += self.q
             above, below = Az - self.u_clipped, self.l_clipped - Az
-        zz = z.dot(z)
         z_norm = _sqrt(zz)
         floor = self._violation_factor * z_norm  # violation_floor(||z||), see checks
-        high, low = (above.max(), below.max()) if m else (0.0, 0.0)  # the largest violations
+        if m <= _LIST_MAX:  # the largest violations (NaN propagates through both ways)
+            high, low = (max(above.tolist()), max(below.tolist())) if m else (0.0, 0.0)
+        else:
+            high, low = _max(above), _max(below)
         worst = high if high > low else low
         if not (high <= floor and low <= floor):  # beyond the floor in a row, or NaN: the root-mean-square test
             e = np.maximum(above, below)
@@ -351,7 +360,9 @@ class AnswerChecker:
             return None
         violation = worst if worst > 0.0 else 0.0
         stationarity = (max(map(abs, r.tolist())) if n <= _LIST_MAX else float(np.abs(r).max())) if n else 0.0
-        return estimate, violation, stationarity, 0.5 * (zz if self._P_identity else zPz) + self.q.dot(z)
+        if objective is None:
+            objective = 0.5 * zPz + self.q.dot(z)
+        return estimate, violation, stationarity, objective
 
     def refine(self, z: np.ndarray, y: np.ndarray) -> KKTPoint | None:
         """:func:`~perfect_control.solvers.kkt.refine_on_active_set` on the current data and tolerances."""

@@ -237,7 +237,7 @@ class DAQPSolver(QPSolver):
             q, l = checker.q, checker.l
         model = self._model
         t0 = _clock()
-        if q is not None and not _isfinite(q.dot(q)) and not np.isfinite(q).all():
+        if q is not None and not _isfinite(checker._q_norm) and not np.isfinite(q).all():  # (the norm: take's)
             self._resend = True
             raise SolverError(
                 f"{self.name} refused the data of this solve: q holds NaN or inf (the step's data overflowed: "
@@ -261,13 +261,13 @@ class DAQPSolver(QPSolver):
                 "l <= u in every row."
             )
         self._resend = False
-        z, _, flag, info = model.solve()  # DAQP's solve prints nothing (its set-up is silenced)
+        z, fval, flag, info = model.solve()  # DAQP's solve prints nothing (its set-up is silenced)
         elapsed = _clock() - t0
         lam = info["lam"]
         self._lam = lam
         y = lam if self._identity else self._duals(lam)
         if flag == _OPTIMAL:
-            accepted = checker.quick_accept(z, y)
+            accepted = checker.quick_accept(z, y, fval)
             if accepted is not None:  # the per-step path
                 estimate, violation, stationarity, objective = accepted
                 record = SolveRecord(
