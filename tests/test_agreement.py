@@ -392,7 +392,8 @@ def test_min_norm_osqp_agrees_over_closed_loop_runs(name, y_ref):
     row = report["qp"]
     assert row.verdict == AGREES  # default tolerance: ||u_qp - u_law|| <= 1e-7
     assert row.max_du <= 1e-7 and row.run_max_dy <= 1e-7
-    assert row.solver == "osqp" and row.status.startswith("solved") and row.iterations is not None
+    # the default solver="auto" gives this condensed QP to DAQP, whose status the row carries
+    assert row.solver == "daqp" and row.status == "optimal" and row.iterations is not None
 
 
 def test_mpc_rows_report_the_solver_status_from_last_record():
@@ -402,7 +403,8 @@ def test_mpc_rows_report_the_solver_status_from_last_record():
     report = compare_runs(plant, {"mpc": MPC(plant, 5, R=1e-3, R_delta=0.0)}, x0, STEPS, y_ref=np.ones(3))
     row = report["mpc"]
     assert row.answered and row.verdict in (AGREES, NOT_MINIMUM_NORM, DISAGREES)
-    assert row.solver == "osqp" and row.status.startswith("solved") and row.iterations is not None
+    # the default solver="auto" gives this condensed QP to DAQP, whose status the row carries
+    assert row.solver == "daqp" and row.status == "optimal" and row.iterations is not None
 
 
 @pytest.mark.parametrize("y_ref", [None, "ones"])

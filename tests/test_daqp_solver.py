@@ -14,11 +14,11 @@ import copy
 import itertools
 import pickle
 
+import daqp
 import numpy as np
 import pytest
 import scipy.sparse as sp
 
-import daqp
 from perfect_control import MPC, OneStepQP, paper_example
 from perfect_control.core.plant import Plant
 from perfect_control.errors import InfeasibleError, InvalidParameterError, InvalidTypeError, SolverError
@@ -74,10 +74,11 @@ def _oracle(problem: QPProblem) -> tuple[np.ndarray, np.ndarray]:
     best = None
     for pick in itertools.product(*choices):
         active = [i for i in range(m) if pick[i] != "free"]
-        if any(pick[i] == "lower" and not np.isfinite(lo[i]) or pick[i] == "upper" and not np.isfinite(hi[i]) for i in active):
+        side = {i: (hi[i] if pick[i] == "upper" else lo[i]) for i in active}
+        if not all(np.isfinite(v) for v in side.values()):  # an absent side cannot be active
             continue
         Aa = A[active]
-        b = np.array([hi[i] if pick[i] == "upper" else lo[i] for i in active])
+        b = np.array([side[i] for i in active])
         K = np.block([[P, Aa.T], [Aa, np.zeros((len(active), len(active)))]])
         try:
             sol = np.linalg.solve(K, np.concatenate([-q, b]))
@@ -145,7 +146,6 @@ def test_daqp_warm_start_keeps_the_working_set():
 def test_infeasible_and_failed_solves_raise_with_daqps_exit_flag():
     problem = _random_qp(0)
     lo, hi = problem.l.copy(), problem.u.copy()
-    lo[1], hi[1] = 5.0, 6.0  # z_1 >= 5 and, by row 2's twin rows, ... : infeasible with the other rows?
     lo[0], hi[0] = -0.1, 0.1
     lo[2], hi[2] = 7.0, 8.0  # z_3 in [-0.1, 0.1] (row 0) and in [7, 8] (row 2): no point
     solver = make_solver("daqp", QPProblem(problem.P, problem.q, problem.A, lo, hi))
@@ -171,7 +171,8 @@ def test_infeasible_and_failed_solves_raise_with_daqps_exit_flag():
 
 
 def test_an_inaccurate_point_is_refused():
-    """The checks judge the point, not DAQP's flag: a corrupted point (flag 1) is refused, by the checker and the adapter."""
+    """The checks judge the point, not DAQP's flag: a corrupted point (flag 1) is refused, by the checker
+    and by the adapter."""
     problem = _random_qp(4)
     solver = make_solver("daqp", problem)
     good = solver.solve()

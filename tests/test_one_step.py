@@ -400,8 +400,10 @@ def test_records_are_kept_per_step():
     simulate(plant, qp, x0, 4, y_ref=np.ones(plant.ny))
     assert len(qp.history) == 4 and qp.last_records == qp.history[-1]
     assert qp.last_record is qp.last_records[-1] and len(qp.last_records) == 2
+    # solver="auto": OSQP on the singular first stage (M'M), DAQP on the second (the identity Hessian)
+    assert [stage.solver for stage in qp.last_records] == list(qp.solver_names) == ["osqp", "daqp"]
     for stage in qp.last_records:
-        assert stage.success and stage.solver == "osqp" and stage.status.startswith("solved")
+        assert stage.success and stage.status.startswith("solved" if stage.solver == "osqp" else "optimal")
         assert isinstance(stage.iterations, int) and stage.iterations > 0 and stage.solve_time > 0
     assert qp.last_solve_time == pytest.approx(sum(r.solve_time for r in qp.last_records))
     qp.clear_history()
@@ -432,7 +434,7 @@ def test_the_history_is_off_by_default_and_can_be_bounded():
 def test_a_failed_solve_raises_with_its_record_and_is_kept():
     plant, x0 = paper_example("C")
     starved = {"max_iter": 1, "polishing": False}
-    qp = OneStepQP(plant, solver_options=starved, keep_history=True)
+    qp = OneStepQP(plant, solver="osqp", solver_options=starved, keep_history=True)
     with pytest.raises(SolverError) as info:
         qp.control(x0, None, [1.0, 2.0, 3.0])
     assert "min-norm" in str(info.value) and "osqp" in str(info.value)

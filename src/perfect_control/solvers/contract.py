@@ -34,6 +34,7 @@ __all__ = [
     "DEFAULT_PRIMAL_TOLERANCE",
     "DEFAULT_DUAL_TOLERANCE",
     "BOUND_CLIP",
+    "fast_record",
 ]
 
 
@@ -124,6 +125,18 @@ class SolveRecord:
         if isinstance(self.raw, BaseException):
             values[8] = {"error": type(self.raw).__name__, "message": str(self.raw)}
         return type(self), tuple(values)
+
+
+_RECORD_FIELDS = tuple(f.name for f in fields(SolveRecord))
+_new = object.__new__
+
+
+def fast_record(*values: Any) -> SolveRecord:
+    """``SolveRecord(*values)`` (all eleven fields, in order) without the frozen dataclass's
+    ``object.__setattr__`` per field: the same object, for the per-step path of the adapters."""
+    record = _new(SolveRecord)
+    record.__dict__.update(zip(_RECORD_FIELDS, values))
+    return record
 
 
 def _noted(record: SolveRecord, note: str) -> SolveRecord:

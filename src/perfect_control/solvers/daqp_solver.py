@@ -71,7 +71,7 @@ import numpy as np
 from ..errors import InvalidParameterError, InvalidTypeError, SolverError
 from .backend import split_box_rows
 from .checker import AnswerChecker
-from .contract import BOUND_CLIP, QPProblem, QPSolution, QPSolver, SolveRecord
+from .contract import BOUND_CLIP, QPProblem, QPSolution, QPSolver, fast_record
 from .exit_codes import DAQP_EXIT_FLAGS, DAQP_INFEASIBLE, exit_text
 from .silence import silenced
 
@@ -95,6 +95,7 @@ _SOFT_OPTIMAL = 2
 _EQUALITY = 5  # DAQP's sense bits ACTIVE | IMMUTABLE
 _isfinite = math.isfinite
 _clock = time.perf_counter
+_record = fast_record
 
 
 def _settings_of(options: dict, name: str) -> dict:
@@ -191,6 +192,7 @@ class DAQPSolver(QPSolver):
         """DAQP's sense: ``5`` on equality rows, the working set ``start`` (or 0) elsewhere; keeps the pattern."""
         eq = upper == lower
         self._eq = eq
+        self._all_equalities = bool(eq.all()) and self._ms == 0
         sense = np.zeros(eq.size, dtype=np.intc) if start is None else np.array(start, dtype=np.intc)
         sense[eq] = _EQUALITY
         return sense
@@ -245,8 +247,8 @@ class DAQPSolver(QPSolver):
             )
         if (l is not None or u is not None) and self._order.size:  # (no row: nothing to update)
             upper, lower = self._bounds()
-            eq = upper == lower
-            if (eq != self._eq).any():  # another pattern of equality rows: a new sense (a cold working set)
+            # the pattern of equality rows: unchanged when every row was one and l is u (the one-step QPs)
+            if not (l is u and self._all_equalities) and ((upper == lower) != self._eq).any():  # a new sense
                 code = model.update(f=q, bupper=upper, blower=lower, sense=self._sense(upper, lower))
             else:
                 code = model.update(f=q, bupper=upper, blower=lower)
@@ -270,7 +272,7 @@ class DAQPSolver(QPSolver):
             accepted = checker.quick_accept(z, y, fval)
             if accepted is not None:  # the per-step path
                 estimate, violation, stationarity, objective = accepted
-                record = SolveRecord(
+                record = _record(
                     self.name, "optimal", True, info["iterations"], objective, violation, stationarity,
                     _clock() - t0, {"exitflag": flag, "solve_time": info["solve_time"]}, estimate, "",
                 )  # fmt: skip

@@ -110,7 +110,7 @@ import scipy.sparse as sp
 from ..errors import InvalidParameterError, InvalidTypeError, SolverError
 from .checker import AnswerChecker, Assessment
 from .checks import primal_violation
-from .contract import BOUND_CLIP, QPProblem, QPSolution, QPSolver, SolveRecord
+from .contract import BOUND_CLIP, QPProblem, QPSolution, QPSolver, fast_record
 from .kkt import KKTPoint
 from .osqp_shim import PublicCalls, osqp_calls, setting_kinds
 from .silence import silenced
@@ -339,7 +339,7 @@ class OSQPSolver(QPSolver):
             accepted = checker.quick_accept(x, y)  # from the point: OSQP's own residuals are not evidence
             if accepted is not None:  # the per-step path: a point that the cheap bound accepts
                 estimate, violation, stationarity, objective = accepted
-                record = SolveRecord(
+                record = fast_record(
                     self.name,
                     info.status if polish == _POLISHED else info.status + _POLISH_TEXT.get(polish, ""),
                     True,
