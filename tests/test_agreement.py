@@ -392,8 +392,7 @@ def test_min_norm_osqp_agrees_over_closed_loop_runs(name, y_ref):
     row = report["qp"]
     assert row.verdict == AGREES  # default tolerance: ||u_qp - u_law|| <= 1e-7
     assert row.max_du <= 1e-7 and row.run_max_dy <= 1e-7
-    # the default solver="auto" gives this condensed QP to DAQP, whose status the row carries
-    assert row.solver == "daqp" and row.status == "optimal" and row.iterations is not None
+    assert row.solver == "osqp" and row.status.startswith("solved") and row.iterations is not None
 
 
 def test_mpc_rows_report_the_solver_status_from_last_record():

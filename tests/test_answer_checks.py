@@ -33,7 +33,7 @@ def test_data_beyond_osqps_infinity_is_refused_not_answered_by_the_previous_step
     if not compiled:
         monkeypatch.setattr(osqp_shim, "VERSION_SUPPORTED", False)  # the public OSQP.update path
     plant, _ = paper_example("C")
-    qp, law = OneStepQP(plant), PerfectControl(plant)
+    qp, law = OneStepQP(plant, solver="osqp"), PerfectControl(plant)
     first = qp.control([1.0, 2.0], H0)
     with pytest.raises(SolverError, match=r"beyond OSQP's infinity .*rescale the plant's units") as info:
         qp.control([1e32, -7e31], H0)  # the law's input is ~1e30: the equality rows are beyond 1e30
@@ -93,7 +93,7 @@ class _Shifted:
 def test_a_shifted_point_with_osqps_report_kept_is_not_accepted():
     plant, x0 = paper_example("C")
     law = PerfectControl(plant)
-    qp = OneStepQP(plant)
+    qp = OneStepQP(plant, solver="osqp")
     solver = qp.solvers[0]
     solver._calls = _Shifted(solver._calls, 1e-3)
     u = qp.control(x0, H0)

@@ -320,3 +320,15 @@ def test_copies_of_a_daqp_mpc_continue_with_the_same_inputs(solver, mode):
             assert "set up again" in clone.last_record.status  # the restore is said, on the first solve only
         else:
             assert clone.last_record.status == "optimal"
+
+
+def test_data_beyond_daqps_infinity_is_refused_by_name_and_the_next_step_is_right():
+    """A one-step QP whose equality rows are ~1e30 (DAQP's infinity): refused, not called infeasible or answered."""
+    plant, _ = paper_example("C")
+    qp = OneStepQP(plant, solver="daqp")
+    history = np.zeros((plant.delay - 1, plant.nu))
+    first = qp.control([1.0, 2.0], history)
+    with pytest.raises(SolverError, match="beyond DAQP's infinity") as info:
+        qp.control([1e32, -7e31], history)
+    assert not isinstance(info.value, InfeasibleError)
+    assert np.abs(qp.control([1.0, 2.0], history) - first).max() <= TOL["oracle"]

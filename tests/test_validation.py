@@ -103,7 +103,7 @@ class _Raising:
 
 def raising_mid_loop(exc):
     """A OneStepQP whose OSQP raises ``exc`` at the third step of a closed loop."""
-    qp = OneStepQP(PLANT)
+    qp = OneStepQP(PLANT, solver="osqp")
     simulate(PLANT, qp, X0, 2)
     qp.solvers[0]._calls = _Raising(qp.solvers[0]._calls, exc)
     return simulate(PLANT, qp, X0, 3)

@@ -330,10 +330,7 @@ class AnswerChecker:
             above, below = Az - self.u_clipped, self.l_clipped - Az
         z_norm = _sqrt(zz)
         floor = self._violation_factor * z_norm  # violation_floor(||z||), see checks
-        if m <= _LIST_MAX:  # the largest violations (NaN propagates through both ways)
-            high, low = (max(above.tolist()), max(below.tolist())) if m else (0.0, 0.0)
-        else:
-            high, low = _max(above), _max(below)
+        high, low = (_max(above), _max(below)) if m else (0.0, 0.0)  # the largest violations (NaN propagates)
         worst = high if high > low else low
         if not (high <= floor and low <= floor):  # beyond the floor in a row, or NaN: the root-mean-square test
             e = np.maximum(above, below)

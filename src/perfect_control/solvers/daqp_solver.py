@@ -258,10 +258,8 @@ class DAQPSolver(QPSolver):
             code = 0
         if code < 0:
             self._resend = True
-            raise SolverError(
-                f"{self.name} refused the data of this solve (DAQP's update returned {code}): check that "
-                "l <= u in every row."
-            )
+            why = self._beyond_infinity() or "check that l <= u in every row."
+            raise SolverError(f"{self.name} refused the data of this solve (DAQP's update returned {code}): {why}")
         self._resend = False
         z, fval, flag, info = model.solve()  # DAQP's solve prints nothing (its set-up is silenced)
         elapsed = _clock() - t0
@@ -279,6 +277,8 @@ class DAQPSolver(QPSolver):
                 return QPSolution(z, y, record)
         status = f"DAQP exit flag {flag} ({exit_text(DAQP_EXIT_FLAGS, flag)})"
         ok = flag in (_OPTIMAL, _SOFT_OPTIMAL)
+        if not ok and self._beyond_infinity():  # not an infeasibility: data DAQP cannot represent
+            raise SolverError(f"{self.name} refused the data of this solve: {self._beyond_infinity()}")
         if not ok:
             z = np.full(z.size, np.nan) if flag == DAQP_INFEASIBLE else z
         return checker.finish(
@@ -291,6 +291,21 @@ class DAQPSolver(QPSolver):
             infeasible=flag == DAQP_INFEASIBLE,
             raw={"exitflag": flag, "solve_time": info["solve_time"]},
         )
+
+    def _beyond_infinity(self) -> str:
+        """What makes the checker's current bounds unrepresentable in DAQP, naming the first such row
+        (``""`` when nothing does): a side at or beyond ``±1e30``, which DAQP reads as absent."""
+        checker = self.checker
+        with np.errstate(invalid="ignore"):
+            beyond = np.flatnonzero(~(checker.l < BOUND_CLIP) | ~(checker.u > -BOUND_CLIP))
+        if beyond.size:
+            i = int(beyond[0])
+            return (
+                f"row {i} has l = {checker.l[i]:.3g}, u = {checker.u[i]:.3g}, beyond DAQP's infinity "
+                f"±{BOUND_CLIP:.0e}, where a bound is read as absent; the data are too large (e.g. a state of "
+                "that size): rescale the plant's units."
+            )
+        return ""
 
     def _duals(self, lam: np.ndarray) -> np.ndarray:
         """Multipliers of the rows of ``A`` from DAQP's (absent simple bounds dropped)."""
