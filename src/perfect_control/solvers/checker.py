@@ -144,9 +144,8 @@ class AnswerChecker:
         self.l_clipped = np.maximum(self.l, -BOUND_CLIP)
         self.u_clipped = np.minimum(self.u, BOUND_CLIP)
         m, n = self.A.shape
-        # [P, A'; A, 0; -A, 0] [z; y] = [Pz + A'y; Az; -Az]: the per-step path's one product (plus the offset
-        # [q; -u; l], kept by take), unless A is large and sparse (a condensed MPC's bounds, A = I): then P
-        # dense and A as CSR
+        # [P, A'; A, 0; -A, 0] [z; y] = [Pz + A'y; Az; -Az]: the per-step path's one product, unless A is large
+        # and sparse (a condensed MPC's bounds, A = I): then P dense and A as CSR
         sparse_A = self.A.size > _DENSE_PRODUCT_MAX and np.count_nonzero(self.A) <= _SPARSE_DENSITY * self.A.size
         self._K = None
         if sparse_A:
@@ -155,7 +154,7 @@ class AnswerChecker:
         else:
             zeros = np.zeros((m, m))
             self._K = np.ascontiguousarray(np.block([[self.P, self.A.T], [self.A, zeros], [-self.A, zeros]]))
-        self._offset = np.concatenate((self.q, -self.u_clipped, self.l_clipped))
+            self._K_eq = self._K[: n + m]  # its first rows: [Pz + A'y; Az] (C order, a view)
         self._row_norms = np.linalg.norm(self.A, axis=1)
         self._sqrt_nz = math.sqrt(max(problem.n_variables, 1))
         self._rounding, self._P_norm, self._At_norm = rounding_constants(self.P, self.A)
@@ -176,20 +175,16 @@ class AnswerChecker:
         for an absent side: what OSQP is given, and what keeps ``0 x inf``
         out of the complementarity term.
         """
-        n = self.q.size
         if q is not None:
             self.q = q
             self._q_norm = math.sqrt(q.dot(q))  # for the rounding floor; NaN stays NaN
-            self._offset[:n] = q
         if l is not None:
             self.l = l
             self.l_clipped = np.maximum(l, -BOUND_CLIP)
-            self._offset[n + l.size :] = self.l_clipped
             self._bounds_changed = True
         if u is not None:
             self.u = u
             self.u_clipped = np.minimum(u, BOUND_CLIP)
-            np.negative(self.u_clipped, out=self._offset[n : n + u.size])
             self._bounds_changed = True
 
     # ------------------------------------------------------------------ curvature
@@ -315,33 +310,49 @@ class AnswerChecker:
         n, m = z.size, y.size
         zz = z.dot(z)
         equalities = self.l is self.u  # every row an equality (one array, as the one-step plans pass)
-        if self._K is not None:  # one product: [P, A'; A, 0; -A, 0] [z; y] + [q; -u; l] = [r; Az - u; l - Az]
-            w = self._K.dot(np.concatenate((z, y)) if m else z)
+        q_norm = self._q_norm
+        if self._K is not None:  # one product: [P, A'; A, 0; -A, 0] [z; y] = [Pz + A'y; Az; -Az]
+            zy = np.concatenate((z, y)) if m else z
+            w = (self._K_eq if equalities else self._K).dot(zy)  # (only [Pz + A'y; Az] for equality rows)
             if objective is None:  # z'Pz = z'(Pz + A'y) - (Az)'y
                 zPz = zz if self._P_identity else z.dot(w[:n]) - (w[n : n + m].dot(y) if m else 0.0)
-            w += self._offset
-            r, above, below = w[:n], w[n : n + m], w[n + m :]
+            r = w[:n]
+            if equalities:
+                e = w[n:]
+                e -= self.l
+            else:
+                above, below = w[n : n + m], w[n + m :]
+                above -= self.u_clipped  # > 0: an upper side violated
+                below += self.l_clipped  # > 0: a lower side violated
         else:  # a large, sparse A: P dense, A and A' as CSR
             r = self.P.dot(z)
             r += self._At_csr.dot(y)
             Az = self._A_csr.dot(z)
             zPz = z.dot(r) - Az.dot(y)  # computed here: a few products against the sparse ones
+            if equalities:
+                e = Az - self.l
+            else:
+                above, below = Az - self.u_clipped, self.l_clipped - Az
+        if q_norm:
             r += self.q
-            above, below = Az - self.u_clipped, self.l_clipped - Az
         z_norm = _sqrt(zz)
         floor = self._violation_factor * z_norm  # violation_floor(||z||), see checks
-        high, low = (_max(above), _max(below)) if m else (0.0, 0.0)  # the largest violations (NaN propagates)
-        worst = high if high > low else low
-        if not (high <= floor and low <= floor):  # beyond the floor in a row, or NaN: the root-mean-square test
-            e = np.maximum(above, below)
-            np.maximum(e, 0.0, out=e)
+        if equalities:  # the signed residual of the rows: its root mean square against the floor
             if not e.dot(e) <= e.size * floor * floor:  # rounding only; also NaN / inf
                 return None
-            worst = float(e.max())
+            worst = (max(map(abs, e.tolist())) if m <= _LIST_MAX else float(np.abs(e).max())) if m else 0.0
+        else:
+            high, low = (_max(above), _max(below)) if m else (0.0, 0.0)  # the largest violations (NaN propagates)
+            worst = high if high > low else low
+            if not (high <= floor and low <= floor):  # beyond the floor in a row, or NaN: the root-mean-square test
+                e = np.maximum(above, below)
+                np.maximum(e, 0.0, out=e)
+                if not e.dot(e) <= e.size * floor * floor:  # rounding only; also NaN / inf
+                    return None
+                worst = float(e.max())
         mu = self._mu if (self._mu is not None and not self._bounds_changed) else self.curvature()
         if not mu > 0.0:  # singular P, or not computed
             return None
-        q_norm = self._q_norm
         y_norm = _sqrt(y.dot(y)) if m else 0.0
         delta = self._rounding * (self._P_norm * z_norm + q_norm + self._At_norm * y_norm)  # residual_floor
         dtol = self.dual_tolerance
