@@ -29,7 +29,7 @@ class FastTheta:
     """Stacks ``theta`` for :meth:`~perfect_control.mpc.controller.MPC.plan` when the arguments have exact shapes.
 
     Accepted without further checks: ``x`` a float array of shape (n,);
-    ``u_past`` ``None`` for ``d = 1``, a float array (d-1, nu) otherwise;
+    ``u_past`` ``None`` or an empty (0, nu) array for ``d = 1``, a float array (d-1, nu) otherwise;
     ``y_ref`` ``None``, a float vector (ny,) (held over the horizon) or a float
     preview (N, ny); finite entries (``theta . theta`` finite).
     """
@@ -51,7 +51,7 @@ class FastTheta:
                 return None
             prev = u_past[0]
             history = u_past.reshape(-1)
-        elif u_past is None:
+        elif u_past is None or (type(u_past) is _ndarray and u_past.shape == (0, self.nu)):
             prev, history = u_last, self._r0[:0]
         else:
             return None

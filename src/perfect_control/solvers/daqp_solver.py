@@ -27,7 +27,12 @@ Per step
     the working set of the last solve, so a step whose active set did not
     change costs one or two iterations. DAQP's multipliers ``lam`` follow
     OSQP's sign convention (``Hz + f + A'lam = 0``, ``lam_i > 0`` at an active
-    upper side) and are mapped back to the rows of ``A``.
+    upper side) and are mapped back to the rows of ``A``. The returned point's
+    simply bounded variables are moved onto their bounds where they cross them
+    (DAQP solves in a transformed space and meets an active bound only to the
+    rounding of that transformation, ~1e-14 on a condensed MPC with
+    ``R = 1e-3``): a move no larger than the violation, after which the
+    checks run on the point returned.
 
 Certification
     An answer is accepted from the returned point and multipliers only:
@@ -200,6 +205,7 @@ class DAQPSolver(QPSolver):
     def _set_up(self, start: np.ndarray | None) -> None:
         """DAQP's model for the problem with the checker's current vectors (working set ``start``, if given)."""
         upper, lower = self._bounds()
+        self._box = (upper[: self._ms], lower[: self._ms])
         self._model = model = daqp.Model()
         model.settings = self.settings
         with silenced(not self.verbose):
@@ -247,6 +253,7 @@ class DAQPSolver(QPSolver):
             )
         if (l is not None or u is not None) and self._order.size:  # (no row: nothing to update)
             upper, lower = self._bounds()
+            self._box = (upper[: self._ms], lower[: self._ms])
             # the pattern of equality rows: unchanged when every row was one and l is u (the one-step QPs)
             if not (l is u and self._all_equalities) and ((upper == lower) != self._eq).any():  # a new sense
                 code = model.update(f=q, bupper=upper, blower=lower, sense=self._sense(upper, lower))
@@ -262,6 +269,10 @@ class DAQPSolver(QPSolver):
             raise SolverError(f"{self.name} refused the data of this solve (DAQP's update returned {code}): {why}")
         self._resend = False
         z, fval, flag, info = model.solve()  # DAQP's solve prints nothing (its set-up is silenced)
+        if self._ms:  # onto the simple bounds: DAQP meets an active one only to its rounding (~1e-14 seen)
+            zb = z[: self._ms]
+            np.minimum(zb, self._box[0], out=zb)
+            np.maximum(zb, self._box[1], out=zb)
         elapsed = _clock() - t0
         lam = info["lam"]
         self._lam = lam
