@@ -155,6 +155,7 @@ class AnswerChecker:
             zeros = np.zeros((m, m))
             self._K = np.ascontiguousarray(np.block([[self.P, self.A.T], [self.A, zeros], [-self.A, zeros]]))
             self._K_eq = self._K[: n + m]  # its first rows: [Pz + A'y; Az] (C order, a view)
+            self._K_abs_top = np.abs(self._K[:n])  # [|P|, |A'|]: the rounding floor of Pz + A'y
         self._row_norms = np.linalg.norm(self.A, axis=1)
         self._sqrt_nz = math.sqrt(max(problem.n_variables, 1))
         self._rounding, self._P_norm, self._At_norm = rounding_constants(self.P, self.A)
@@ -297,7 +298,7 @@ class AnswerChecker:
         against ``sqrt(m)`` floors), the curvature ``mu`` is positive, and
         ``(||r||_2 + sqrt(nz) delta) / mu`` (``delta`` the rounding floor,
         :func:`~perfect_control.solvers.checks.residual_floor`) plus the
-        complementarity term is at most ``dual_tolerance``; that term is
+        complementarity term is at most ``dual_tolerance * max(1, ||z||_inf)``; that term is
         first bounded by the largest gap ``g_i`` of a row with ``y_i != 0``
         (each row's term is a minimum that includes ``g_i``; for an
         active-set answer, whose multipliers vanish off its working set, it
@@ -356,7 +357,16 @@ class AnswerChecker:
         y_norm = _sqrt(y.dot(y)) if m else 0.0
         delta = self._rounding * (self._P_norm * z_norm + q_norm + self._At_norm * y_norm)  # residual_floor
         dtol = self.dual_tolerance
+        if zz > 1.0:  # the limit of the class docstring, dual_tolerance x max(1, ||z||_inf), as assess applies it
+            z_inf = _max(np.abs(z))
+            dtol = dtol * z_inf if z_inf > 1.0 else dtol
         estimate = (_sqrt(r.dot(r)) + self._sqrt_nz * delta) / mu
+        if not estimate <= dtol and self._K is not None and estimate == estimate:
+            # The norm products of that floor are pessimistic on large data (seen: an estimate of 4e-6 for
+            # ||r|| = 3e-10 on mu = 3e-3): the floor from the terms themselves, gamma (|P||z| + |A'||y| + |q|)
+            # (the elementwise rounding of the product, sqrt(k) eps as everywhere here), one more product.
+            t = self._K_abs_top.dot(np.abs(zy))
+            estimate = (_sqrt(r.dot(r)) + self._rounding * (_sqrt(t.dot(t)) + q_norm)) / mu
         if not equalities and m and estimate <= dtol:
             # The complementarity term is at most the largest gap g_i of a row with y_i != 0 (each row's term
             # is a min that includes g_i): a few vector operations, exact for an active-set answer, whose
