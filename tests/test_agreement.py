@@ -402,7 +402,8 @@ def test_mpc_rows_report_the_solver_status_from_last_record():
     report = compare_runs(plant, {"mpc": MPC(plant, 5, R=1e-3, R_delta=0.0)}, x0, STEPS, y_ref=np.ones(3))
     row = report["mpc"]
     assert row.answered and row.verdict in (AGREES, NOT_MINIMUM_NORM, DISAGREES)
-    assert row.solver == "osqp" and row.status.startswith("solved") and row.iterations is not None
+    # the default solver="auto" gives this condensed QP to DAQP, whose status the row carries
+    assert row.solver == "daqp" and row.status == "optimal" and row.iterations is not None
 
 
 @pytest.mark.parametrize("y_ref", [None, "ones"])

@@ -180,6 +180,7 @@ CERTIFIES_INFEASIBILITY = {
     "casadi:proxqp": "'PROXQP_PRIMAL_INFEASIBLE'",
     "qpsolvers:piqp": "'PIQP_PRIMAL_INFEASIBLE'",
     "qpsolvers:scs": "SCS exit flag -2, 'infeasible'",
+    "daqp": "DAQP exit flag -1, read from daqp.Model's solve",
     "qpsolvers:daqp": "DAQP exit flag -1 (qpsolvers drops it; the adapter asks daqp.solve for it)",
     "casadi:daqp": "DAQP exit flag -1 (CasADi 3.8 reports only the bare number)",
     "casadi:qpoases": "'Initial QP could not be solved due to infeasibility!'",
@@ -297,7 +298,7 @@ def test_bad_arguments_are_refused():
 
 def test_available_solvers_and_tables():
     assert SOLVERS[0] == "osqp"
-    assert all(s == "osqp" or s.split(":")[0] in ("qpsolvers", "casadi") for s in SOLVERS)
+    assert all(s in ("osqp", "daqp") or s.split(":")[0] in ("qpsolvers", "casadi") for s in SOLVERS)
     assert "qpsolvers:osqp" in SOLVERS  # a test dependency: qpsolvers with OSQP is always there
     for name in SOLVERS:  # every installed solver is characterised, none falls back to the loose default
         assert name in EXPECTED_ACCURACY, f"add {name} to EXPECTED_ACCURACY with a reason"
@@ -593,7 +594,7 @@ def test_the_first_pass_cuts_the_iterations_of_example_c_mpc_with_the_same_input
     with the one-pass controller (both are checked against the same tolerance)."""
     plant, x0 = paper_example("C")
     rng = np.random.default_rng(4)
-    kwargs = dict(Q=1.0, R=1e-3, R_delta=0.0, u_min=-0.05, u_max=0.05, formulation="sparse")
+    kwargs = dict(Q=1.0, R=1e-3, R_delta=0.0, u_min=-0.05, u_max=0.05, formulation="sparse", solver="osqp")
     two, one = MPC(plant, 20, **kwargs), MPC(plant, 20, solver_options={"first_pass": False}, **kwargs)
     counts = {"two": 0, "one": 0}
     x, u_hist = np.array(x0, dtype=float), np.zeros((plant.delay - 1, plant.nu))

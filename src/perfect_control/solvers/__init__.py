@@ -12,6 +12,12 @@ Solver names:
 - ``"osqp"``: OSQP's own Python API, ``update`` + warm start, a checked
   first pass at eps 1e-4 and the accurate settings when it is refused
   (:mod:`~perfect_control.solvers.osqp_solver`);
+- ``"daqp"``: DAQP's own ``daqp.Model``, the dense Hessian factorised once,
+  ``update`` of the changed vectors and the working set kept between solves
+  (:mod:`~perfect_control.solvers.daqp_solver`);
+- ``"auto"``: ``"daqp"`` for a small or medium QP with a positive definite
+  Hessian, ``"osqp"`` otherwise (:func:`~perfect_control.solvers.selection.choose_solver`;
+  the solver set up names itself in its records);
 - ``"qpsolvers:<name>"``: a backend of qpsolvers, solved afresh each call
   (:mod:`~perfect_control.solvers.qpsolvers_solver`);
 - ``"casadi:<plugin>"``: a CasADi conic plugin
@@ -47,8 +53,10 @@ from .contract import (
     SolveRecord,
     Tolerance,
 )
+from .daqp_solver import DAQP_DEFAULTS, DAQPSolver
 from .osqp_solver import OSQP_DEFAULTS, OSQP_FIRST_PASS, OSQPSolver
 from .qpsolvers_solver import QpsolversSolver
+from .selection import AUTO, DAQP_MAX_VARIABLES, SolverChoice, choose_solver
 
 __all__ = [
     "make_solver",
@@ -60,7 +68,12 @@ __all__ = [
     "DUAL_TOLERANCE",
     "EXPECTED_ACCURACY",
     "OSQP_DEFAULTS",
+    "DAQP_DEFAULTS",
     "OSQP_FIRST_PASS",
+    "AUTO",
+    "DAQP_MAX_VARIABLES",
+    "SolverChoice",
+    "choose_solver",
     "QPProblem",
     "QPSolution",
     "QPSolver",
@@ -92,6 +105,7 @@ EXPECTED_ACCURACY: dict[str, Tolerance] = {
     ),
     "qpsolvers:osqp": Tolerance(1e-7, _POLISHED + " (same OSQP, solved from scratch)"),
     "casadi:osqp": Tolerance(1e-7, _POLISHED + " (CasADi's bundled OSQP)"),
+    "daqp": Tolerance(1e-9, _EXACT + " (DAQP's own Model, warm started from the last working set)"),
     "qpsolvers:daqp": Tolerance(1e-9, _EXACT),
     "casadi:daqp": Tolerance(1e-9, _EXACT),
     "qpsolvers:quadprog": Tolerance(1e-9, _EXACT + " (Goldfarb-Idnani dual method)"),
@@ -127,14 +141,15 @@ def expected_accuracy(name: str) -> Tolerance:
 
 @cache
 def _available() -> tuple[str, ...]:
-    names = ["osqp"]
+    names = ["osqp", "daqp"]
     names += [f"qpsolvers:{s}" for s in sorted(qpsolvers.available_solvers)]
     names += [f"casadi:{p}" for p in casadi_plugins()]
     return tuple(names)
 
 
 def available_solvers() -> list[str]:
-    """Names accepted by :func:`make_solver` on this machine: ``"osqp"``, ``"qpsolvers:*"``, ``"casadi:*"``."""
+    """Names accepted by :func:`make_solver` here: ``"osqp"``, ``"daqp"``, ``"qpsolvers:*"``, ``"casadi:*"``
+    (and ``"auto"``, which picks one of the first two)."""
     return list(_available())
 
 
@@ -144,8 +159,10 @@ def make_solver(name: str, problem: QPProblem, options: dict | None = None, verb
     Parameters
     ----------
     name:
-        ``"osqp"``, ``"qpsolvers:<backend>"`` or ``"casadi:<plugin>"``; see
-        :func:`available_solvers`.
+        ``"osqp"``, ``"daqp"``, ``"qpsolvers:<backend>"`` or ``"casadi:<plugin>"``; see
+        :func:`available_solvers`. ``"auto"`` picks ``"daqp"`` or ``"osqp"`` for this problem
+        (:func:`~perfect_control.solvers.selection.choose_solver`); it takes no solver options
+        beyond the two tolerances.
     problem:
         The QP; its ``P`` and ``A`` are fixed from now on, its vectors are
         the starting ones (``solve(q, l, u)`` replaces them).
@@ -184,13 +201,22 @@ def make_solver(name: str, problem: QPProblem, options: dict | None = None, verb
     }
     tols["verbose"] = verbose
     family, _, backend = name.partition(":")
+    if name == AUTO:
+        if opts:
+            raise InvalidParameterError(
+                f"solver 'auto' takes no solver options ({', '.join(map(repr, opts))} given): they belong to one "
+                "solver; name it (solver='osqp' or 'daqp') to pass its options."
+            )
+        name = choose_solver(problem).name
     if name == "osqp":
         return OSQPSolver(problem, opts, **tols)
+    if name == "daqp":
+        return DAQPSolver(problem, opts, **tols)
     if family == "qpsolvers" and backend:
         return QpsolversSolver(backend, problem, opts, **tols)
     if family == "casadi" and backend:
         return CasadiSolver(backend, problem, opts, **tols)
     raise InvalidParameterError(
-        f"unknown solver {name!r}; use 'osqp', 'qpsolvers:<name>' or 'casadi:<plugin>'. "
+        f"unknown solver {name!r}; use 'osqp', 'daqp', 'qpsolvers:<name>' or 'casadi:<plugin>'. "
         f"Available here: {', '.join(available_solvers())}."
     )
