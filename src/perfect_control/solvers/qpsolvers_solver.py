@@ -72,8 +72,10 @@ QPSOLVERS_DEFAULTS: dict[str, dict[str, Any]] = {
     "highs": {"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10},
     "scs": {"eps_abs": 1e-10, "eps_rel": 1e-10},
     # DAQP's dual tolerance decides when a constraint leaves the active set; at its default it can stop
-    # early on a singular problem (a bounded least-squares stage).
-    "daqp": {"dual_tol": 1e-14},
+    # early on a singular problem (a bounded least-squares stage). Its primal tolerance (default 1e-6)
+    # decides when a violated row joins it: at the default an MPC answer came back 4.6e-7 outside a bound,
+    # beyond the package's 1e-7 check (paper C, d = 3, N = 50); the direct adapter uses the same 1e-10.
+    "daqp": {"dual_tol": 1e-14, "primal_tol": 1e-10},
     "quadprog": {},
 }
 
