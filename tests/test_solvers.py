@@ -779,7 +779,11 @@ def test_osqp_records_keep_its_status_codes_as_plain_ints_on_every_path():
     from perfect_control import MPC, OneStepQP, paper_example
 
     plant, x0 = paper_example("C")
-    runs = [OneStepQP(plant), OneStepQP(plant, u_min=-0.01, u_max=0.01), MPC(plant, horizon=5)]
+    runs = [
+        OneStepQP(plant, solver="osqp"),
+        OneStepQP(plant, u_min=-0.01, u_max=0.01, solver="osqp"),
+        MPC(plant, horizon=5, solver="osqp"),
+    ]
     for controller in runs:
         controller.control(x0)
         records = getattr(controller, "last_records", None) or [controller.last_record]
