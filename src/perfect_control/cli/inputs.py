@@ -70,7 +70,7 @@ class ControllerSpec:
     horizon: int | None = None
 
 
-SPEC_HELP = "law, qp, qp:SOLVER (osqp, qpsolvers:NAME, casadi:PLUGIN), mpc:N or mpc:N:SOLVER"
+SPEC_HELP = "law, qp, qp:SOLVER (auto [default], osqp, daqp, qpsolvers:NAME, casadi:PLUGIN), mpc:N or mpc:N:SOLVER"
 
 
 def parse_controller_spec(text: str) -> ControllerSpec:
