@@ -180,16 +180,16 @@ class BareOSQP:
 class BareOSQPLexicographic:
     """The bounded one-step QP as two bare OSQP loops: least squares over the box, then the smallest input.
 
-    Stage 2's parameter is the stage-1 input moved into the box, as the package does.
+    Stage 2's parameter is the stage-1 input moved into the box, as the package does. When ``rank CB =
+    nu`` the problem has stage 1 alone (its minimiser is unique), and so has this loop.
     """
 
     def __init__(self, problem, settings: dict | None = None) -> None:
-        s1, s2 = problem.stages
         nu = problem.M.shape[1]
         self.lo, self.hi = problem.u_min, problem.u_max
         self.stages = [
             BareOSQP(s.problem.P, s.problem.A, *one_step_affine(s), parts, nu, settings=settings)
-            for s, parts in ((s1, "one-step"), (s2, "vector"))
+            for s, parts in zip(problem.stages, ("one-step", "vector"))
         ]
 
     @property
@@ -202,6 +202,8 @@ class BareOSQPLexicographic:
 
     def control(self, x, u_past, y_ref=None):
         u_star = np.clip(self.stages[0].control(x, u_past, y_ref), self.lo, self.hi)
+        if len(self.stages) == 1:
+            return u_star
         return np.clip(self.stages[1].control(u_star, None), self.lo, self.hi)
 
 
