@@ -121,7 +121,7 @@ def curvature_parts(P: np.ndarray, A_eq: np.ndarray | None = None) -> tuple[floa
         return math.inf, math.inf, np.zeros((0, 0))
     if n > CURVATURE_MAX_VARIABLES:
         return math.nan, math.nan, None
-    with single_threaded_blas():  # a few hundred rows: faster on one thread, and independent of the machine's load
+    with single_threaded_blas(n):  # a few hundred rows: faster on one thread, and independent of the machine's load
         return _curvature_parts(P, A_eq, n)
 
 

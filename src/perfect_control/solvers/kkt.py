@@ -134,7 +134,7 @@ def kkt_solve(
     if n + k <= _DENSE_KKT_MAX:
         Aa = A[rows]
         K = np.block([[P, Aa.T], [Aa, np.zeros((k, k))]])
-        with np.errstate(all="ignore"), warnings.catch_warnings(), single_threaded_blas():  # see core._blas
+        with np.errstate(all="ignore"), warnings.catch_warnings(), single_threaded_blas(n + k):  # see core._blas
             warnings.simplefilter("ignore")  # SciPy's LinAlgWarning on a singular matrix: handled below
             try:
                 lu = sla.lu_factor(K, check_finite=False)
