@@ -46,6 +46,7 @@ PUBLIC_NAMES = {
     "simulate_batch",
     "BatchTrajectory",
     "paper_example",
+    "quadruple_tank",
     "PAPER_EXAMPLES",
     "Diagnosis",
     "diagnose",

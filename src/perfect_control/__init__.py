@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING
 
 from .analysis.agreement import AgreementReport, AgreementRow, AgreementTolerance, compare_at_states, compare_runs
 from .core.diagnosis import Diagnosis, diagnose
-from .core.examples import PAPER_EXAMPLES, paper_example
+from .core.examples import PAPER_EXAMPLES, paper_example, quadruple_tank
 from .core.inverses import (
     h_inverse,
     least_squares_inverse,
@@ -95,6 +95,7 @@ __all__ = [
     "simulate_batch",
     "BatchTrajectory",
     "paper_example",
+    "quadruple_tank",
     "PAPER_EXAMPLES",
     "Diagnosis",
     "diagnose",

@@ -104,7 +104,7 @@ def quadruple_tank(operating_point: str = "non-minimum-phase", dt: float = 5.0) 
 
     Examples
     --------
-    >>> from perfect_control.core.examples import quadruple_tank
+    >>> from perfect_control import quadruple_tank
     >>> round(quadruple_tank().diagnose().spectral_radius, 4)
     1.0673
     """
