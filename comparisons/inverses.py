@@ -113,17 +113,17 @@ class NotBuilt(Exception):
 @dataclass(frozen=True)
 class Controller:
     name: str
-    build: Callable[[Plant, np.ndarray], tuple[object, str]]  # (controller, note)
+    build: Callable[[Plant, np.ndarray], tuple[object, str, object]]  # (controller, note, what was found)
     perfect: bool  # keeps y(k >= d) = 0
 
 
 def _law(plant: Plant, x0: np.ndarray):
-    return PerfectControl(plant), ""
+    return PerfectControl(plant), "", None
 
 
 def _stabilising(plant: Plant, x0: np.ndarray):
     found = stabilising_inverse(plant)
-    return PerfectControl(plant, inverse=found.inverse), found.method
+    return PerfectControl(plant, inverse=found.inverse), found.method, found
 
 
 def _zero_placing(plant: Plant, x0: np.ndarray):
@@ -132,16 +132,16 @@ def _zero_placing(plant: Plant, x0: np.ndarray):
     if m == 0:
         raise NotBuilt(f"no free control zero: {structure.reason}")
     placed = place_control_zeros(plant, PLACED[:m])
-    return PerfectControl(plant, inverse=placed.inverse), f"free zeros at {list(PLACED[:m])}: {placed.method}"
+    return PerfectControl(plant, inverse=placed.inverse), f"free zeros at {list(PLACED[:m])}: {placed.method}", placed
 
 
 def _least_energy(plant: Plant, x0: np.ndarray):
     found = minimum_energy(plant, x0)
-    return found.controller, found.reason
+    return found.controller, found.reason, found
 
 
 def _mpc(plant: Plant, x0: np.ndarray):
-    return MPC(plant, horizon=20, Q=1.0, R=0.1, R_delta=0.0), "unconstrained, Q = I, R = 0.1 I"
+    return MPC(plant, horizon=20, Q=1.0, R=0.1, R_delta=0.0), "unconstrained, Q = I, R = 0.1 I", None
 
 
 CONTROLLERS = (
@@ -189,6 +189,7 @@ class Result:
     u_norms: np.ndarray | None = None
     y_norms: np.ndarray | None = None
     inverse: np.ndarray | None = None
+    found: object = None  # what the builder computed: StabilisingInverse, ZeroPlacement or MinimumEnergy
 
 
 def loop_radius(controller) -> float:
@@ -209,31 +210,29 @@ def whole_energy_steps(radius: float) -> int:
     return int(min(LONG_STEPS, max(STEPS, np.ceil(-18.0 / (2.0 * np.log10(radius))))))
 
 
-def run(case: Case, ctrl: Controller, steps: int) -> tuple[Result, object]:
+def run(case: Case, ctrl: Controller, steps: int) -> Result:
     p = case.plant
     try:
-        controller, note = ctrl.build(p, case.x0)
+        controller, note, found = ctrl.build(p, case.x0)
     except NotBuilt as why:
-        return Result(case.label, ctrl.name, str(why), False), None
+        return Result(case.label, ctrl.name, str(why), False)
     traj = simulate(p, controller, case.x0, steps)
     u, y, x = traj.u, traj.y, traj.x
     scale = max(float(np.abs(x).max()) * float(np.linalg.norm(p.C, 2)), 1e-300)
-    return (
-        Result(
-            case.label,
-            ctrl.name,
-            note,
-            True,
-            radius=loop_radius(controller),
-            peak_u=float(np.abs(u).max()),
-            energy=float((u**2).sum()),
-            output_error=float((y[p.delay :] ** 2).sum()),
-            regulation=float(np.abs(y[p.delay :]).max()) / scale,
-            u_norms=np.linalg.norm(u, axis=1),
-            y_norms=np.linalg.norm(y, axis=1),
-            inverse=getattr(controller, "inverse", None),
-        ),
-        controller,
+    return Result(
+        case.label,
+        ctrl.name,
+        note,
+        True,
+        radius=loop_radius(controller),
+        peak_u=float(np.abs(u).max()),
+        energy=float((u**2).sum()),
+        output_error=float((y[p.delay :] ** 2).sum()),
+        regulation=float(np.abs(y[p.delay :]).max()) / scale,
+        u_norms=np.linalg.norm(u, axis=1),
+        y_norms=np.linalg.norm(y, axis=1),
+        inverse=getattr(controller, "inverse", None),
+        found=found,
     )
 
 
@@ -268,8 +267,7 @@ def checks_for(case: Case, results: dict[str, Result]) -> list[Check]:
             ok,
         )
     )
-    found = stabilising_inverse(p)
-    lower = found.lower_bound
+    lower = stab.found.lower_bound
     out.append(
         Check(
             f"{subject} / stabilising X",
@@ -290,8 +288,8 @@ def checks_for(case: Case, results: dict[str, Result]) -> list[Check]:
             )
         )
     if placed.built:
-        structure = zero_structure(p)
-        want = np.concatenate([structure.fixed_zeros, PLACED[: structure.free_dimension]])
+        fixed = placed.found.fixed_zeros
+        want = np.concatenate([fixed, PLACED[: p.n - fixed.size]])
         got = np.linalg.eigvals((np.eye(p.n) - p.B @ placed.inverse @ p.C) @ p.A)
         worst = max(float(np.abs(got - w).min()) for w in want)
         worst = max(worst, max(float(np.abs(want - g).min()) for g in got))
@@ -304,7 +302,7 @@ def checks_for(case: Case, results: dict[str, Result]) -> list[Check]:
                 worst <= ZERO_ATOL,
             )
         )
-    energy = minimum_energy(p, case.x0)
+    energy = least.found
     if energy.finite and energy.spectral_radius < 1:
         long = whole_energy_steps(energy.spectral_radius)
         spent = float((simulate(p, energy.controller, case.x0, long).u ** 2).sum())
@@ -434,7 +432,7 @@ def main(argv: list[str] | None = None) -> int:
     for case in case_list:
         by_name = {}
         for ctrl in CONTROLLERS:
-            r, _ = run(case, ctrl, args.steps)
+            r = run(case, ctrl, args.steps)
             by_name[ctrl.name] = r
             results.append(r)
             if r.note:
