@@ -31,7 +31,7 @@ from .checks import (
     violation_floor,
 )
 from .contract import BOUND_CLIP, DEFAULT_DUAL_TOLERANCE, QPProblem, QPSolution, SolveRecord
-from .kkt import KKTPoint, refine_on_active_set
+from .kkt import ActiveSetRefiner, KKTPoint
 
 __all__ = ["Assessment", "AnswerChecker"]
 
@@ -81,7 +81,8 @@ class AnswerChecker:
       error by orders of magnitude); when it exceeds the
       tolerance the actual error is measured instead: the distance
       ``||z - z_kkt||_inf`` to the verified KKT point of the active set that
-      ``(z, y)`` indicate (:meth:`refine`, a factorisation paid only then).
+      ``(z, y)`` indicate (:meth:`refine`: a factorisation paid only then, or, once
+      refinements recur, a few products with ``P^{-1}`` kept across solves).
       Without such a point the bound decides;
     - with ``mu = 0`` (``P`` singular on the free directions: the minimiser
       is not unique): the stationarity residual ``||r||_inf`` is at most
@@ -148,9 +149,10 @@ class AnswerChecker:
         # and sparse (a condensed MPC's bounds, A = I): then P dense and A as CSR
         sparse_A = self.A.size > _DENSE_PRODUCT_MAX and np.count_nonzero(self.A) <= _SPARSE_DENSITY * self.A.size
         self._K = None
+        self._A_prod, self._At_prod = self.A, None  # what products with A and A' use: CSR when A is large, sparse
         if sparse_A:
-            self._A_csr = sp.csr_matrix(self.A)
-            self._At_csr = sp.csr_matrix(self.A.T)
+            self._A_csr = self._A_prod = sp.csr_matrix(self.A)
+            self._At_csr = self._At_prod = sp.csr_matrix(self.A.T)
         else:
             zeros = np.zeros((m, m))
             self._K = np.ascontiguousarray(np.block([[self.P, self.A.T], [self.A, zeros], [-self.A, zeros]]))
@@ -168,6 +170,7 @@ class AnswerChecker:
         self._singular: tuple[float, np.ndarray | None] | None = None  # (mu_plus, kernel), when mu = 0
         self._set_rows(np.zeros(0, dtype=int), np.arange(self.l.size))  # the rows mu was computed for
         self._bounds_changed = False
+        self._refiner = ActiveSetRefiner(self.P, self._A_prod, (problem.P, problem.A))
 
     def take(self, q, l, u) -> None:
         """Keep the vectors of this solve (``None`` keeps the previous one), and ``l``, ``u`` clipped.
@@ -281,7 +284,7 @@ class AnswerChecker:
         into the residual ``r``.
         """
         y = drop_absent_multipliers(y, self.l, self.u)
-        r_inf, r2 = stationarity_error(self.P, self.q, self.A, z, y, self._rounding)
+        r_inf, r2 = stationarity_error(self.P, self.q, self._A_prod, z, y, self._rounding, self._At_prod)
         return r_inf, r2, self._complementarity(z, y, mu)
 
     # ------------------------------------------------------------------ the checks
@@ -303,7 +306,13 @@ class AnswerChecker:
         (each row's term is a minimum that includes ``g_i``; for an
         active-set answer, whose multipliers vanish off its working set, it
         is the rounding of the active rows), and computed only when that bound
-        is too loose. NaN or inf anywhere gives ``None``. The figures returned (for the record) are
+        is too loose. For a large sparse ``A`` the floor ``delta`` is, when its
+        norm products do not do, the one :meth:`assess` uses, from the norms of
+        the terms (:func:`~perfect_control.solvers.checks.stationarity_error`).
+        Once the checker's refiner keeps a factor of ``P``, a bound that still
+        fails is replaced by the measured error (the distance to the verified
+        KKT point plus its own bound, as :meth:`assess` measures it) at the
+        cost of a few products. NaN or inf anywhere gives ``None``. The figures returned (for the record) are
         the largest violation and ``||r||_inf``; the objective is computed
         from the point unless the solver's own value at that point is given
         (``objective``: DAQP's, which is not evidence and is not used in any test).
@@ -327,9 +336,11 @@ class AnswerChecker:
                 below += self.l_clipped  # > 0: a lower side violated
         else:  # a large, sparse A: P dense, A and A' as CSR
             r = self.P.dot(z)
-            r += self._At_csr.dot(y)
+            Pz_norm = _sqrt(r.dot(r))
+            Aty = self._At_csr.dot(y)
+            zPz = z.dot(r)  # computed here: a product against the sparse ones saved
+            r += Aty
             Az = self._A_csr.dot(z)
-            zPz = z.dot(r) - Az.dot(y)  # computed here: a few products against the sparse ones
             if equalities:
                 e = Az - self.l
             else:
@@ -360,8 +371,13 @@ class AnswerChecker:
         if zz > 1.0:  # the limit of the class docstring, dual_tolerance x max(1, ||z||_inf), as assess applies it
             z_inf = _max(np.abs(z))
             dtol = dtol * z_inf if z_inf > 1.0 else dtol
-        estimate = (_sqrt(r.dot(r)) + self._sqrt_nz * delta) / mu
-        if not estimate <= dtol and self._K is not None and estimate == estimate:
+        r_norm = _sqrt(r.dot(r))
+        estimate = (r_norm + self._sqrt_nz * delta) / mu
+        if not estimate <= dtol and self._K is None and estimate == estimate:
+            # The floor of assess (stationarity_error) from the norms of the terms, which the sparse branch has
+            # computed separately: what assess accepts without a refinement, accepted here in no more products.
+            estimate = (r_norm + self._rounding * (Pz_norm + q_norm + _sqrt(Aty.dot(Aty)))) / mu
+        elif not estimate <= dtol and estimate == estimate:
             # The norm products of that floor are pessimistic on large data (seen: an estimate of 4e-6 for
             # ||r|| = 3e-10 on mu = 3e-3): the floor from the terms themselves, gamma (|P||z| + |A'||y| + |q|)
             # (the elementwise rounding of the product, sqrt(k) eps as everywhere here), one more product.
@@ -374,6 +390,8 @@ class AnswerChecker:
             gap = -min((above * (y > 0)).min(), (below * (y < 0)).min())
             bound = estimate + (gap if gap > 0.0 else 0.0)
             estimate = bound if bound <= dtol else estimate + self._complementarity(z, y, mu)
+        if not estimate <= dtol and estimate == estimate and self._refiner.factor:  # measured, by the factor kept
+            estimate = self._measured(z, y, mu)[0]
         if not estimate <= dtol:  # also NaN
             return None
         violation = worst if worst > 0.0 else 0.0
@@ -383,19 +401,11 @@ class AnswerChecker:
         return estimate, violation, stationarity, objective
 
     def refine(self, z: np.ndarray, y: np.ndarray) -> KKTPoint | None:
-        """:func:`~perfect_control.solvers.kkt.refine_on_active_set` on the current data and tolerances."""
-        return refine_on_active_set(
-            self.P,
-            self.q,
-            self.A,
-            self.l,
-            self.u,
-            z,
-            y,
-            primal_tolerance=self.primal_tolerance,
-            dual_tolerance=self.dual_tolerance,
-            sparse=(self.problem.P, self.problem.A),
-        )
+        """:func:`~perfect_control.solvers.kkt.refine_on_active_set` on the current data and tolerances, by the
+        checker's :class:`~perfect_control.solvers.kkt.ActiveSetRefiner` (once it keeps a factor of ``P``,
+        :meth:`quick_accept` also measures an answer its bound does not accept)."""
+        tolerances = {"primal_tolerance": self.primal_tolerance, "dual_tolerance": self.dual_tolerance}
+        return self._refiner(self.q, self.A, self.l, self.u, z, y, **tolerances)
 
     def assess(self, z: np.ndarray, dual: np.ndarray | None, *, ok: bool, refine: bool = True) -> Assessment:
         """Run the checks of the class docstring on ``(z, dual)``, every figure computed from the point.
@@ -437,11 +447,11 @@ class AnswerChecker:
 
     def _primal_check(self, z: np.ndarray) -> tuple[float, list[str]]:
         """The constraint violation at ``z`` and the failure it makes, if any (NaN or inf fails)."""
-        viol = primal_violation(self.A, z, self.l, self.u)
+        viol = primal_violation(self._A_prod, z, self.l, self.u)
         tol = self.primal_tolerance
         if viol <= tol:  # False for nan; the relative test is only needed (and paid) above tol
             return viol, []
-        scale = max(1.0, float(np.abs(self.A @ z).max(initial=0.0))) if math.isfinite(viol) else 1.0
+        scale = max(1.0, float(np.abs(self._A_prod @ z).max(initial=0.0))) if math.isfinite(viol) else 1.0
         if viol <= tol * scale and math.isfinite(scale):
             return viol, []
         return viol, [f"constraint violation {viol:.3g} > tolerance {tol:.1g} x max(1, ||Az||_inf) = {tol * scale:.3g}"]
@@ -464,17 +474,10 @@ class AnswerChecker:
         if not refine:
             failure = self._bound_failure(estimate, limit, stationarity, mu, comp)
             return Assessment(viol, stationarity, estimate, (failure,))
-        point = self.refine(z, y)  # the bound is for the worst direction: measure the error
-        if point is None:
+        measured, distance, own_bound, point = self._measured(z, y, mu)  # the bound is for the worst
+        if point is None:  # direction: the error measured
             failure = self._bound_failure(estimate, limit, stationarity, mu, comp)
             return Assessment(viol, stationarity, estimate, (failure,), None, True)
-        distance = float(np.abs(z - point.z).max(initial=0.0))
-        # The KKT point is itself computed in floating point: its residuals are rounding, not zero, and on a
-        # curvature mu they allow an error of ||r_kkt|| / mu. Measured error = distance + that bound: what is
-        # certified, not what is hoped.
-        _, r2_kkt, comp_kkt = self._error_terms(point.z, point.y, mu)
-        own_bound = r2_kkt / mu + comp_kkt
-        measured = distance + own_bound
         failures = ()
         if not measured <= limit:
             failures = (
@@ -484,6 +487,23 @@ class AnswerChecker:
                 f"curvature mu = {mu:.3g} of P)",
             )
         return Assessment(viol, stationarity, measured, failures, point, True)
+
+    def _measured(self, z, y, mu: float) -> tuple[float, float, float, KKTPoint | None]:
+        """``(measured, distance, own bound, point)``: the error of ``z`` measured against the verified KKT point
+        of its active set (:meth:`refine`); ``(nan, nan, nan, None)`` without such a point.
+
+        The KKT point is itself computed in floating point: its residuals are
+        rounding, not zero, and on a curvature ``mu`` they allow an error of
+        ``||r_kkt|| / mu`` (plus its complementarity term). Measured error =
+        ``||z - z_kkt||_inf`` + that bound: what is certified, not what is hoped.
+        """
+        point = self.refine(z, y)
+        if point is None:
+            return math.nan, math.nan, math.nan, None
+        distance = float(np.abs(z - point.z).max(initial=0.0))
+        _, r2_kkt, comp_kkt = self._error_terms(point.z, point.y, mu)
+        own_bound = r2_kkt / mu + comp_kkt
+        return distance + own_bound, distance, own_bound, point
 
     def _at_rounding(self, z: np.ndarray, viol: float) -> bool:
         """Whether ``viol`` is at most rounding (:func:`~perfect_control.solvers.checks.violation_floor`)."""

@@ -327,15 +327,15 @@ def violation_effect(A, l, u, z, viol: float, primal_tolerance: float, condition
     return math.sqrt(rows.shape[0]) * viol / float(kept[-1]) * math.sqrt(max(condition, 1.0))
 
 
-def stationarity_error(P, q, A, z, y, rounding: float) -> tuple[float, float]:
+def stationarity_error(P, q, A, z, y, rounding: float, At=None) -> tuple[float, float]:
     """``(||r||_inf, ||r||_2 + delta_2)`` of ``r = Pz + q + A'y``, with its rounding floor ``delta_2``.
 
     ``delta_2 = sqrt(k) eps (||Pz||_2 + ||q||_2 + ||A'y||_2)`` (``rounding``
     is ``sqrt(k) eps``, :func:`rounding_constants`): from the terms
     themselves, far less pessimistic on a large dense ``P`` than the norm
-    product of :func:`residual_floor`.
+    product of :func:`residual_floor`. ``At``: ``A'`` when kept (e.g. as CSR), else ``A.T`` is used.
     """
-    Pz, Aty = P @ z, A.T @ y
+    Pz, Aty = P @ z, (A.T if At is None else At) @ y
     r = Pz + q + Aty
     floor = rounding * (np.linalg.norm(Pz) + np.linalg.norm(q) + np.linalg.norm(Aty))
     return float(np.abs(r).max(initial=0.0)), float(np.linalg.norm(r)) + float(floor)
