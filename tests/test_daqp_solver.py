@@ -225,15 +225,16 @@ def test_auto_picks_daqp_for_small_definite_and_osqp_otherwise():
     assert choose_solver(problem).name == "daqp" and make_solver("auto", problem).name == "daqp"
     singular = QPProblem(sp.csc_matrix(np.diag([1.0, 1.0, 0.0, 1.0, 1.0])), problem.q, problem.A, problem.l, problem.u)
     assert choose_solver(singular).name == "osqp" and "semidefinite" in choose_solver(singular).reason
-    n = DAQP_MAX_VARIABLES + 1
-    big = QPProblem(sp.identity(n, format="csc"), np.ones(n), sp.identity(n, format="csc"), -np.ones(n), np.ones(n))
-    assert choose_solver(big).name == "osqp"
+    assert DAQP_MAX_VARIABLES == 3000  # measured: benchmarks/speed_grid.py's (20, 30, 25) cells, see selection.py
+    for n, name in ((2000, "daqp"), (DAQP_MAX_VARIABLES, "daqp"), (DAQP_MAX_VARIABLES + 1, "osqp")):
+        eye = sp.identity(n, format="csc")
+        assert choose_solver(QPProblem(2.0 * eye, np.ones(n), eye, -np.ones(n), np.ones(n))).name == name
 
 
 def test_auto_in_mpc_and_one_step_qp_by_size_and_structure():
     plant, x0 = paper_example("C")
     w, b = mpc_weights(plant, R=1e-3), mpc_bounds(plant, u_min=-1, u_max=1)
-    for N in (1, 5, 20, 100):  # N nu <= 1000: condensed, DAQP (the OSQP model would take sparse from N = 20)
+    for N in (1, 5, 20, 100, 500):  # N nu <= 3000: condensed, DAQP (the OSQP model would take sparse from N = 20)
         assert choose_formulation(plant, N, w, b, solver="auto")[0] == "condensed"
     assert choose_formulation(plant, 20, w, b, solver="osqp")[0] == "sparse"
     mpc = MPC(plant, 20, R=1e-3, u_min=-0.1, u_max=0.1)

@@ -161,7 +161,8 @@ class MPC:
         ``"auto"`` gives each QP of the controller the solver of
         :func:`~perfect_control.solvers.selection.choose_solver`: DAQP, an
         active-set solver warm started from the last working set, for a
-        condensed QP of at most 1000 variables with a positive definite
+        condensed QP of at most :data:`~perfect_control.solvers.selection.DAQP_MAX_VARIABLES` (3000) variables
+        with a positive definite
         Hessian (with ``formulation="auto"`` such a QP is condensed), OSQP
         otherwise (larger QPs, and the least-violation stage of prioritised soft
         bounds, whose Hessian is singular). The solvers in use are

@@ -143,12 +143,17 @@ def _curvature_parts(P, A_eq, n: int) -> tuple[float, float, np.ndarray | None]:
     else:
         H = 0.5 * (P + P.T)
         H = H.toarray() if sp.issparse(H) else H
-    w, V = np.linalg.eigh(H)
-    top = max(float(w[-1]), 0.0)
-    singular = w <= _SINGULAR_FACTOR * H.shape[0] * np.finfo(float).eps * top
+    def singular_of(w):
+        return w <= _SINGULAR_FACTOR * H.shape[0] * np.finfo(float).eps * max(float(w[-1]), 0.0)
+
+    w = np.linalg.eigvalsh(H)  # the eigenvectors (three times the cost at nz = 3000) only for a kernel
+    kernel = np.zeros((H.shape[0], 0))
+    if singular_of(w)[0]:
+        w, V = np.linalg.eigh(H)
+        kernel = V[:, singular_of(w)]
+    singular = singular_of(w)
     mu = 0.0 if singular[0] else float(w[0])
     mu_plus = float(w[~singular][0]) if (~singular).any() else math.inf
-    kernel = V[:, singular]
     if Z is not None:
         kernel = Z @ kernel
     return mu, mu_plus, kernel

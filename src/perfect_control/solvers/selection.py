@@ -37,10 +37,13 @@ __all__ = ["AUTO", "DAQP_MAX_VARIABLES", "SolverChoice", "choose_solver"]
 #: The name that asks for the rule.
 AUTO = "auto"
 
-#: Largest QP (variables) given to DAQP by ``solver="auto"``: a dense Hessian of 10^6 entries (8 MB), the
-#: size of a condensed MPC with N nu = 1000 (e.g. N = 100, nu = 10); beyond it a sparse formulation with
-#: OSQP scales better.
-DAQP_MAX_VARIABLES = 1000
+#: Largest QP (variables) given to DAQP by ``solver="auto"``: a dense Hessian of 9 10^6 entries (72 MB), the
+#: size of a condensed MPC with N nu = 3000 (e.g. N = 100, nu = 30); beyond it a sparse formulation with
+#: OSQP scales better. Measured on the speed grid's random (20, 30, 25) plant (benchmarks/speed_grid.py,
+#: 2026-12-23): the condensed QP on DAQP took 4.9 ms a step at 1500 variables (N = 50; the sparse QP on
+#: OSQP 12.4 ms) and 25 ms at 3000 (N = 100; OSQP sparse ~220 ms, a bare OSQP loop 39 ms), within 1.3x of
+#: a raw DAQP loop; its price is DAQP's set-up, ~26 s at 3000 variables (the sparse QP's, under 1 s).
+DAQP_MAX_VARIABLES = 3000
 
 
 @dataclass(frozen=True)
