@@ -19,6 +19,8 @@ import scipy.sparse as sp
 from ..errors import InfeasibleError, SolverError
 from .assessment import Assessment, singular_checks
 from .checks import (
+    abs_sums,
+    checker_matrices,
     complementarity_term,
     curvature,
     curvature_from_eigenvalues,
@@ -119,7 +121,9 @@ class AnswerChecker:
     primal_tolerance, dual_tolerance: the two tolerances above (``dual_tolerance``
         defaults to :data:`~perfect_control.solvers.contract.DEFAULT_DUAL_TOLERANCE`).
     name: the solver's name, for the record and the messages.
-    P, A: dense copies of the problem's matrices (C order).
+    keep_sparse: keep ``P`` and ``A`` sparse when worth it (:func:`~perfect_control.solvers.checks.checker_matrices`):
+        then no dense copy, CSR products, and KKT systems factorised by SuperLU.
+    P, A: dense copies of the problem's matrices (C order), or CSR ones (``sparse`` is then ``True``).
     q, l, u: the current vectors; ``l_clipped``, ``u_clipped`` the bounds clipped at
         ``±``:data:`~perfect_control.solvers.contract.BOUND_CLIP` (what OSQP is given).
     """
@@ -131,14 +135,14 @@ class AnswerChecker:
         dual_tolerance: float | None = None,
         *,
         name: str,
+        keep_sparse: bool = False,
     ) -> None:
         self.name = name
         self.problem = problem
         problem.check_finite(name)
         self.primal_tolerance = float(primal_tolerance)
         self.dual_tolerance = float(DEFAULT_DUAL_TOLERANCE.value if dual_tolerance is None else dual_tolerance)
-        self.P = np.ascontiguousarray(problem.P.toarray(), dtype=np.float64)  # C order: faster products
-        self.A = np.ascontiguousarray(problem.A.toarray(), dtype=np.float64)
+        self.P, self.A, self.sparse = checker_matrices(problem.P, problem.A, keep_sparse)
         self.q = np.array(problem.q, dtype=np.float64)
         self.l = np.array(problem.l, dtype=np.float64)
         self.u = np.array(problem.u, dtype=np.float64)
@@ -147,7 +151,9 @@ class AnswerChecker:
         m, n = self.A.shape
         # [P, A'; A, 0; -A, 0] [z; y] = [Pz + A'y; Az; -Az]: the per-step path's one product, unless A is large
         # and sparse (a condensed MPC's bounds, A = I): then P dense and A as CSR
-        sparse_A = self.A.size > _DENSE_PRODUCT_MAX and np.count_nonzero(self.A) <= _SPARSE_DENSITY * self.A.size
+        sparse_A = self.sparse or (
+            self.A.size > _DENSE_PRODUCT_MAX and np.count_nonzero(self.A) <= _SPARSE_DENSITY * self.A.size
+        )
         self._K = None
         self._A_prod, self._At_prod = self.A, None  # what products with A and A' use: CSR when A is large, sparse
         if sparse_A:
@@ -158,12 +164,13 @@ class AnswerChecker:
             self._K = np.ascontiguousarray(np.block([[self.P, self.A.T], [self.A, zeros], [-self.A, zeros]]))
             self._K_eq = self._K[: n + m]  # its first rows: [Pz + A'y; Az] (C order, a view)
             self._K_abs_top = np.abs(self._K[:n])  # [|P|, |A'|]: the rounding floor of Pz + A'y
-        self._row_norms = np.linalg.norm(self.A, axis=1)
+        self._row_norms = np.sqrt(abs_sums(self.A.multiply(self.A) if self.sparse else self.A * self.A, 1))
         self._sqrt_nz = math.sqrt(max(problem.n_variables, 1))
         self._rounding, self._P_norm, self._At_norm = rounding_constants(self.P, self.A)
-        self._A_norm = float(np.abs(self.A).sum(axis=1).max(initial=0.0))  # ||A||_inf, for the violation floor
+        self._A_norm = float(abs_sums(self.A, 1).max(initial=0.0))  # ||A||_inf, for the violation floor
         self._P_lambda_max: float | None = None
-        self._P_identity = bool(np.array_equal(self.P, np.eye(self.P.shape[0])))
+        eye = sp.identity(n, format="csr") if self.sparse else np.eye(n)
+        self._P_identity = bool(not abs(self.P - eye).max() if self.sparse else np.array_equal(self.P, eye))
         self._q_norm = math.sqrt(self.q.dot(self.q))
         self._violation_factor = violation_floor(1.0, self._rounding, self._A_norm)
         self._mu: float | None = None  # curvature, computed at the first check that needs it
@@ -244,10 +251,11 @@ class AnswerChecker:
         self._eq_rows, self._eq_count = block(eq), eq.size
         self._ineq_rows = block(ineq)
         A_ineq = self.A[ineq]
-        nnz = np.count_nonzero(A_ineq)
+        nnz = A_ineq.nnz if self.sparse else np.count_nonzero(A_ineq)
         # a large, sparse block (a sparse MPC's bounds) is multiplied as CSR: scipy's fixed per-call cost
         # is paid back on large blocks
-        sparse = A_ineq.size > _DENSE_PRODUCT_MAX and nnz <= _SPARSE_DENSITY * A_ineq.size
+        size = A_ineq.shape[0] * A_ineq.shape[1]
+        sparse = self.sparse or (size > _DENSE_PRODUCT_MAX and nnz <= _SPARSE_DENSITY * size)
         self._A_ineq = sp.csr_matrix(A_ineq) if sparse else np.ascontiguousarray(A_ineq)
         self._row_norms_ineq = self._row_norms[ineq]
 
@@ -306,13 +314,10 @@ class AnswerChecker:
         (each row's term is a minimum that includes ``g_i``; for an
         active-set answer, whose multipliers vanish off its working set, it
         is the rounding of the active rows), and computed only when that bound
-        is too loose. For a large sparse ``A`` the floor ``delta`` is, when its
-        norm products do not do, the one :meth:`assess` uses, from the norms of
-        the terms (:func:`~perfect_control.solvers.checks.stationarity_error`).
-        Once the checker's refiner keeps a factor of ``P``, a bound that still
-        fails is replaced by the measured error (the distance to the verified
-        KKT point plus its own bound, as :meth:`assess` measures it) at the
-        cost of a few products. NaN or inf anywhere gives ``None``. The figures returned (for the record) are
+        is too loose. For a large sparse ``A`` the floor is, when its norm products do not do, :meth:`assess`'s
+        (:func:`~perfect_control.solvers.checks.stationarity_error`). Once the refiner keeps a factor of ``P``,
+        a bound that still fails gives way to the error measured as :meth:`assess` measures it, in a few
+        products. NaN or inf anywhere gives ``None``. The figures returned (for the record) are
         the largest violation and ``||r||_inf``; the objective is computed
         from the point unless the solver's own value at that point is given
         (``objective``: DAQP's, which is not evidence and is not used in any test).
@@ -433,7 +438,7 @@ class AnswerChecker:
         if mu > 0.0:  # False for nan: not computed
             assessment = self._bounded_checks(z, y, viol, mu, refine)
         else:
-            assessment = self._singular_checks(z, y, viol, mu)
+            assessment = singular_checks(self, z, y, viol, mu)  # mu = 0 or not computed
         if assessment.accepted and not math.isfinite(assessment.error_estimate):  # never accept without a bound
             return Assessment(
                 viol,
@@ -492,10 +497,9 @@ class AnswerChecker:
         """``(measured, distance, own bound, point)``: the error of ``z`` measured against the verified KKT point
         of its active set (:meth:`refine`); ``(nan, nan, nan, None)`` without such a point.
 
-        The KKT point is itself computed in floating point: its residuals are
-        rounding, not zero, and on a curvature ``mu`` they allow an error of
-        ``||r_kkt|| / mu`` (plus its complementarity term). Measured error =
-        ``||z - z_kkt||_inf`` + that bound: what is certified, not what is hoped.
+        The KKT point is itself computed in floating point: its residuals are rounding, not zero, and on a
+        curvature ``mu`` they allow an error of ``||r_kkt|| / mu`` (plus its complementarity term). Measured
+        error = ``||z - z_kkt||_inf`` + that bound: what is certified, not what is hoped.
         """
         point = self.refine(z, y)
         if point is None:
@@ -511,8 +515,9 @@ class AnswerChecker:
 
     def _violation_effect(self, z: np.ndarray, viol: float, mu: float) -> float:
         """:func:`~perfect_control.solvers.checks.violation_effect` on this problem (an SVD, paid only then)."""
-        if self._P_lambda_max is None:
-            self._P_lambda_max = float(np.linalg.norm(self.P, 2)) if self.P.size else 0.0
+        if self._P_lambda_max is None:  # (kept sparse: ||P||_inf, an upper bound of lambda_max)
+            dense = float(np.linalg.norm(self.P, 2)) if self.P.shape[0] and not self.sparse else 0.0
+            self._P_lambda_max = self._P_norm if self.sparse else dense
         return violation_effect(self.A, self.l, self.u, z, viol, self.primal_tolerance, self._P_lambda_max / mu)
 
     def _bound_failure(self, estimate: float, limit: float, stationarity: float, mu: float, comp: float) -> str:
@@ -521,10 +526,6 @@ class AnswerChecker:
             f"{limit:.3g} (stationarity residual ||Pz + q + A'y||_inf = {stationarity:.3g} on the curvature "
             f"mu = {mu:.3g} of P" + (f", complementarity term {comp:.3g})" if comp else ")")
         )
-
-    def _singular_checks(self, z, y, viol: float, mu: float) -> Assessment:
-        """The checks for ``mu = 0`` or not computed: :func:`~perfect_control.solvers.assessment.singular_checks`."""
-        return singular_checks(self, z, y, viol, mu)
 
     def _has_inequalities(self) -> bool:
         """Whether a row that is not an equality exists (at the last :meth:`curvature`)."""

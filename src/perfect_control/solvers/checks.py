@@ -45,6 +45,9 @@ __all__ = [
     "VIOLATION_FLOOR_FACTOR",
     "stationarity_error",
     "drop_absent_multipliers",
+    "abs_sums",
+    "checker_matrices",
+    "SPARSE_COPY_MIN",
 ]
 
 #: Largest problem whose curvature is computed (a dense eigenvalue problem, once per solver): beyond it
@@ -59,9 +62,28 @@ _ELIMINATION_MAX_GROWTH = 1e12
 #: A curvature below this times ``nz * eps * lambda_max`` is rounding: ``P`` is singular there.
 _SINGULAR_FACTOR = 10.0
 
+#: A checker asked to keep a problem sparse keeps it so when dense copies of ``P`` and ``A`` would hold more
+#: than this many entries (32 MB) and the matrices at most a tenth of them (:func:`checker_matrices`).
+SPARSE_COPY_MIN = 4_000_000
+
 #: A constraint violation at most this times ``sqrt(k) eps ||A||_inf ||z||_2`` is the rounding of ``Az - b``
 #: itself (:func:`violation_floor`).
 VIOLATION_FLOOR_FACTOR = 20.0
+
+
+def checker_matrices(P, A, keep_sparse: bool) -> tuple:
+    """``(P, A, sparse)``: a checker's copies of the problem's sparse ``P`` and ``A``.
+
+    Dense (C order: faster products) unless ``keep_sparse`` and the dense
+    copies would hold more than :data:`SPARSE_COPY_MIN` entries with at most
+    a tenth of them non-zero; then CSR (``sparse`` is ``True``).
+    """
+    n, m = P.shape[0], A.shape[0]
+    entries = n * (n + m)
+    if keep_sparse and entries > SPARSE_COPY_MIN and P.nnz + A.nnz <= 0.1 * entries:
+        return sp.csr_matrix(P, dtype=np.float64), sp.csr_matrix(A, dtype=np.float64), True
+    dense = [np.ascontiguousarray(M.toarray(), dtype=np.float64) for M in (P, A)]
+    return dense[0], dense[1], False
 
 
 def primal_violation(A: np.ndarray, z: np.ndarray, l: np.ndarray, u: np.ndarray) -> float:
@@ -143,6 +165,7 @@ def _curvature_parts(P, A_eq, n: int) -> tuple[float, float, np.ndarray | None]:
     else:
         H = 0.5 * (P + P.T)
         H = H.toarray() if sp.issparse(H) else H
+
     def singular_of(w):
         return w <= _SINGULAR_FACTOR * H.shape[0] * np.finfo(float).eps * max(float(w[-1]), 0.0)
 
@@ -252,17 +275,26 @@ def complementarity_term(A, l_clipped, u_clipped, row_norms, z, y, mu: float) ->
     return float(comp.max())
 
 
-def rounding_constants(P: np.ndarray, A: np.ndarray) -> tuple[float, float, float]:
+def rounding_constants(P, A) -> tuple[float, float, float]:
     """``(sqrt(k) eps, ||P||_inf, ||A'||_inf)`` for the rounding floor of ``r = Pz + q + A'y``.
 
     ``k`` is the most terms a row of ``r`` sums (the typical, not the
-    worst-case, growth of rounding errors is ``sqrt(k) eps``).
+    worst-case, growth of rounding errors is ``sqrt(k) eps``). ``P`` and
+    ``A`` dense or sparse (a stored zero of a sparse one counts as a term).
     """
-    absP, absA = np.abs(P), np.abs(A)
-    P_norm = float(absP.sum(axis=1).max(initial=0.0))
-    At_norm = float(absA.sum(axis=0).max(initial=0.0))
-    terms = np.count_nonzero(absP, axis=1) + np.count_nonzero(absA, axis=0) + 1 if P.size else np.ones(1)
+    P_norm = float(abs_sums(P, 1).max(initial=0.0))
+    At_norm = float(abs_sums(A, 0).max(initial=0.0))
+    if sp.issparse(P) or sp.issparse(A):
+        P_terms, A_terms = np.diff(sp.csr_matrix(P).indptr), np.diff(sp.csc_matrix(A).indptr)
+    else:
+        P_terms, A_terms = np.count_nonzero(P, axis=1), np.count_nonzero(A, axis=0)
+    terms = P_terms + A_terms + 1 if P.shape[0] else np.ones(1)
     return math.sqrt(float(np.max(terms, initial=1))) * np.finfo(np.float64).eps, P_norm, At_norm
+
+
+def abs_sums(M, axis: int) -> np.ndarray:
+    """The sums of ``|M|`` along ``axis`` as a 1-d array (``axis=1``: row sums), ``M`` dense or sparse."""
+    return np.asarray(abs(M).sum(axis=axis)).ravel()
 
 
 def residual_floor(z: np.ndarray, q: np.ndarray, y: np.ndarray, rounding: float, P_norm: float, At_norm: float):
@@ -323,6 +355,7 @@ def violation_effect(A, l, u, z, viol: float, primal_tolerance: float, condition
     with np.errstate(invalid="ignore"):
         near = (l == u) | ~(Az - l > slack) | ~(u - Az > slack)  # NaN counts as near
     rows = A[near]
+    rows = rows.toarray() if sp.issparse(rows) else rows  # (a sparse A: the rows near a side, on this rare path)
     if not rows.size:
         return 0.0
     s = np.linalg.svd(rows, compute_uv=False)

@@ -164,13 +164,13 @@ def kkt_solve(
     (LU, one refinement step; least squares when singular, also to rounding
     (a pivot below ``(nz + k) eps`` times the largest: LU's answer would be
     noise, seen: multipliers of ``7e13`` for two copies of one active row):
-    dependent active rows, or ``P`` singular on them); beyond it by SuperLU on the sparse
+    dependent active rows, or ``P`` singular on them); beyond it, or for a sparse ``P``, by SuperLU on the sparse
     ``(P, A)`` of ``sparse`` (built from the dense ones when not given).
     ``None`` when no finite solution is found.
     """
     n, k = q.size, rows.size
-    rhs = np.concatenate([-q, b])
-    if n + k <= _DENSE_KKT_MAX:
+    rhs = np.concatenate([-q, b])  # (a sparse P: a checker that keeps the problem sparse; SuperLU below)
+    if n + k <= _DENSE_KKT_MAX and not sp.issparse(P):
         Aa = A[rows]
         K = np.block([[P, Aa.T], [Aa, np.zeros((k, k))]])
         with np.errstate(all="ignore"), warnings.catch_warnings(), single_threaded_blas(n + k):  # see core._blas
@@ -283,7 +283,7 @@ class KKTFactor:
     def of(cls, P: np.ndarray, A) -> KKTFactor | None:
         """The factor of the dense ``P`` and ``A`` (dense or sparse), or ``None`` (not positive definite, too large)."""
         n = P.shape[0]
-        if not 0 < n <= FACTOR_MAX_VARIABLES:
+        if not 0 < n <= FACTOR_MAX_VARIABLES or sp.issparse(P):  # (a problem kept sparse: no dense inverse)
             return None
         with single_threaded_blas(n), np.errstate(all="ignore"):
             cho = _cholesky(P)

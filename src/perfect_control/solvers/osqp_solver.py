@@ -233,7 +233,7 @@ class OSQPSolver(QPSolver):
         self.name = name
         self.problem = problem
         self.verbose = bool(verbose)
-        self.checker = checker = AnswerChecker(problem, primal_tolerance, dual_tolerance, name=name)
+        self.checker = checker = AnswerChecker(problem, primal_tolerance, dual_tolerance, name=name, keep_sparse=True)
         options = dict(options or {})
         first_pass = options.pop("first_pass", True)
         if not isinstance(first_pass, bool):
@@ -268,7 +268,7 @@ class OSQPSolver(QPSolver):
         n = problem.n_variables
         self._P_pinv = None
         if 0 < n <= _REFINE_MAX_VARIABLES:  # one eigendecomposition: P^+ and, without equality rows, mu
-            P = checker.P
+            P = problem.P.toarray()  # (the checker may keep P sparse)
             with single_threaded_blas():  # up to 2000 rows, at construction: see core._blas
                 w, V = np.linalg.eigh(0.5 * (P + P.T))
             keep = np.abs(w) > n * np.finfo(np.float64).eps * np.abs(w).max(initial=0.0)
