@@ -340,11 +340,11 @@ class AnswerChecker:
                 above -= self.u_clipped  # > 0: an upper side violated
                 below += self.l_clipped  # > 0: a lower side violated
         else:  # a large, sparse A: P dense, A and A' as CSR
-            r = self.P.dot(z)
-            Pz_norm = _sqrt(r.dot(r))
+            Pz = self.P.dot(z)
+            Pz_norm = _sqrt(Pz.dot(Pz))
             Aty = self._At_csr.dot(y)
-            zPz = z.dot(r)  # computed here: a product against the sparse ones saved
-            r += Aty
+            zPz = z.dot(Pz)  # computed here: a product against the sparse ones saved
+            r = Pz + Aty
             Az = self._A_csr.dot(z)
             if equalities:
                 e = Az - self.l
@@ -396,7 +396,7 @@ class AnswerChecker:
             bound = estimate + (gap if gap > 0.0 else 0.0)
             estimate = bound if bound <= dtol else estimate + self._complementarity(z, y, mu)
         if not estimate <= dtol and estimate == estimate and self._refiner.factor:  # measured, by the factor kept
-            estimate = self._measured(z, y, mu)[0]
+            estimate = self._measured(z, y, mu, None if self._K is not None else Pz)[0]
         if not estimate <= dtol:  # also NaN
             return None
         violation = worst if worst > 0.0 else 0.0
@@ -405,12 +405,12 @@ class AnswerChecker:
             objective = 0.5 * zPz + self.q.dot(z)
         return estimate, violation, stationarity, objective
 
-    def refine(self, z: np.ndarray, y: np.ndarray) -> KKTPoint | None:
+    def refine(self, z: np.ndarray, y: np.ndarray, Pz: np.ndarray | None = None) -> KKTPoint | None:
         """:func:`~perfect_control.solvers.kkt.refine_on_active_set` on the current data and tolerances, by the
         checker's :class:`~perfect_control.solvers.kkt.ActiveSetRefiner` (once it keeps a factor of ``P``,
-        :meth:`quick_accept` also measures an answer its bound does not accept)."""
+        :meth:`quick_accept` also measures an answer its bound does not accept; ``Pz``: ``P @ z``, if known)."""
         tolerances = {"primal_tolerance": self.primal_tolerance, "dual_tolerance": self.dual_tolerance}
-        return self._refiner(self.q, self.A, self.l, self.u, z, y, **tolerances)
+        return self._refiner(self.q, self.A, self.l, self.u, z, y, **tolerances, Pz=Pz)
 
     def assess(self, z: np.ndarray, dual: np.ndarray | None, *, ok: bool, refine: bool = True) -> Assessment:
         """Run the checks of the class docstring on ``(z, dual)``, every figure computed from the point.
@@ -493,7 +493,7 @@ class AnswerChecker:
             )
         return Assessment(viol, stationarity, measured, failures, point, True)
 
-    def _measured(self, z, y, mu: float) -> tuple[float, float, float, KKTPoint | None]:
+    def _measured(self, z, y, mu: float, Pz=None) -> tuple[float, float, float, KKTPoint | None]:
         """``(measured, distance, own bound, point)``: the error of ``z`` measured against the verified KKT point
         of its active set (:meth:`refine`); ``(nan, nan, nan, None)`` without such a point.
 
@@ -501,7 +501,7 @@ class AnswerChecker:
         curvature ``mu`` they allow an error of ``||r_kkt|| / mu`` (plus its complementarity term). Measured
         error = ``||z - z_kkt||_inf`` + that bound: what is certified, not what is hoped.
         """
-        point = self.refine(z, y)
+        point = self.refine(z, y, Pz)
         if point is None:
             return math.nan, math.nan, math.nan, None
         distance = float(np.abs(z - point.z).max(initial=0.0))

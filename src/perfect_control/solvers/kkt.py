@@ -73,6 +73,7 @@ def refine_on_active_set(
     dual_tolerance: float,
     sparse: tuple[sp.spmatrix, sp.spmatrix] | None = None,
     factor: KKTFactor | None = None,
+    Pz: np.ndarray | None = None,
 ) -> KKTPoint | None:
     """The exact KKT point of the active set that ``(z, y)`` indicate, corrected until it is optimal.
 
@@ -101,7 +102,7 @@ def refine_on_active_set(
     (dependent active rows); the products with ``A`` then use its sparse copy.
     How a system was solved does not matter to the verdict: the point is
     kept only if it passes the tests above, and a caller judges its
-    residuals itself.
+    residuals itself. ``Pz``: ``P @ z`` when the caller has it (for the factor).
 
     Returns the :class:`KKTPoint`, or ``None`` if no optimal active set was
     found. Costs a factorisation per solve: meant for answers the checks
@@ -124,7 +125,8 @@ def refine_on_active_set(
         seen.add(key)
         rows = np.flatnonzero(lower | upper)
         b = np.where(lower, l, u)[rows]
-        sol = None if factor is None else factor.solve(q, rows, b, z, y[rows])
+        sol = None if factor is None else factor.solve(q, rows, b, z, y[rows], Pz)
+        Pz = None  # (of the first point only)
         if sol is None:
             sol = kkt_solve(P, q, A, rows, b, sparse=sparse)
         if sol is None:
@@ -218,14 +220,14 @@ class ActiveSetRefiner:
         self.calls = 0
         self.factor: KKTFactor | None | bool = None
 
-    def __call__(self, q, A, l, u, z, y, *, primal_tolerance: float, dual_tolerance: float) -> KKTPoint | None:
+    def __call__(self, q, A, l, u, z, y, *, primal_tolerance: float, dual_tolerance: float, Pz=None) -> KKTPoint | None:
         """:func:`refine_on_active_set` of ``(z, y)`` on the vectors ``q``, ``l``, ``u`` (``A``: the dense one)."""
         self.calls += 1
         if self.factor is None and self.calls >= FACTOR_AT_CALL:
             self.factor = KKTFactor.of(self.P, self.A_prod) or False
         tolerances = {"primal_tolerance": primal_tolerance, "dual_tolerance": dual_tolerance}
         return refine_on_active_set(
-            self.P, q, A, l, u, z, y, **tolerances, sparse=self.sparse, factor=self.factor or None
+            self.P, q, A, l, u, z, y, **tolerances, sparse=self.sparse, factor=self.factor or None, Pz=Pz
         )  # fmt: skip
 
 
@@ -295,10 +297,11 @@ class KKTFactor:
         return cls(P, sp.csr_matrix(A), np.ascontiguousarray(0.5 * (X + X.T)))
 
     def solve(
-        self, q: np.ndarray, rows: np.ndarray, b: np.ndarray, z: np.ndarray, y_a: np.ndarray
+        self, q: np.ndarray, rows: np.ndarray, b: np.ndarray, z: np.ndarray, y_a: np.ndarray, Pz=None
     ) -> np.ndarray | None:
         """``[z; y_a]`` of the KKT system of ``rows`` held at ``b``, refined from ``(z, y_a)``; ``None`` if ``S``
-        is not positive definite (dependent active rows) or the result is not finite."""
+        is not positive definite (dependent active rows) or the result is not finite. ``Pz``: ``P @ z`` when
+        the caller has it (saves a product)."""
         P, X, n = self.P, self.X, self.P.shape[0]
         z = np.array(z, dtype=np.float64)
         y_a = np.array(y_a, dtype=np.float64)
@@ -324,13 +327,15 @@ class KKTFactor:
         with np.errstate(all="ignore"), warnings.catch_warnings():
             warnings.simplefilter("ignore")
             if rows.size:
-                G = X[:, cols] if cols is not None else np.asarray((Aa @ X).T)  # X A_a' (X symmetric)
-                S = G[cols] if cols is not None else np.asarray(Aa @ G)
+                Gt = X[cols] if cols is not None else np.asarray(Aa @ X)  # A_a X = (X A_a')', rows gathered
+                S = Gt[:, cols] if cols is not None else np.asarray(Aa @ Gt.T)
+                G = Gt.T
                 cho = _cholesky(S)
                 if cho is None:
                     return None
             for _ in range(_FACTOR_STEPS):
-                r = P @ z + q
+                r = (P @ z if Pz is None else Pz) + q
+                Pz = None
                 if rows.size:
                     r += transposed(y_a)
                     Xr = X @ r
