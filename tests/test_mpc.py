@@ -368,7 +368,8 @@ def test_solver_is_set_up_once_and_only_vectors_are_updated(monkeypatch):
     mpc = MPC(plant, 10, R=1e-3, u_min=-0.05, u_max=0.05, solver="osqp")
     simulate(plant, mpc, x0, 12)
     assert len(made) == 1 and setups == [True]  # set up once, warm started
-    assert len(solves) == 12 and all(kw == ["l", "q", "u"] and not a for a, kw in solves)
+    # input bounds only: l and u never change, and the short step (mpc.lean_step) passes q alone
+    assert len(solves) == 12 and all(kw == ["q"] and not a for a, kw in solves)
     # prioritised soft output bounds: two QPs, each set up once; one solve a step while the hard
     # problem is feasible (soft_stages="auto"), two with soft_stages="always"
     for stages, per_step in (("auto", 1), ("always", 2)):

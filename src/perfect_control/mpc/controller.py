@@ -67,6 +67,7 @@ from ..errors import InfeasibleError, InvalidParameterError, SolverError
 from ..qp.prediction import PredictionModel
 from ..solvers.contract import SolveRecord
 from .formulation import choose_formulation
+from .lean_step import LinearTermStep
 from .plan import MPCPlan
 from .problem import (
     FORMULATIONS,
@@ -78,8 +79,8 @@ from .problem import (
     sparse_qp,
 )
 from .settings import describe_weight
-from .step_data import FastTheta
-from .targets import TARGETS, SteadyStateTarget, as_input_target, input_target_q
+from .step_data import FastTheta, previous_input
+from .targets import TARGETS, SteadyStateTarget, as_input_target, describe_target, input_target_q
 from .uniqueness import check_unique_minimiser
 
 __all__ = ["MPC", "MPCPlan", "choose_formulation"]
@@ -98,13 +99,6 @@ RELAX_ABSOLUTE = 1e-9
 #: How prioritised soft bounds spend their QPs: ``"auto"`` solves the hard problem first and the two
 #: stages only when it is infeasible; ``"always"`` solves both stages at every step.
 SOFT_STAGES = ("auto", "always")
-
-
-def _describe_target(u_ref) -> list | str:
-    """An input target as plain data: its rows, or ``"callable <name>"``."""
-    if callable(u_ref):
-        return f"callable {getattr(u_ref, '__qualname__', type(u_ref).__name__)}"
-    return u_ref.tolist()
 
 
 class MPC:
@@ -332,12 +326,15 @@ class MPC:
         #: The time index of the next :meth:`control` call (the ``k`` of a callable ``u_ref``).
         self.k = 0
         self._targets = None if target is None else SteadyStateTarget(plant, w.Q, b.u_min, b.u_max)
-        self.last_plan: MPCPlan | None = None
+        self._last_plan: MPCPlan | None = None
+        self._pending: tuple | None = None  # the last step of the short path, until last_plan is read
         self._last_record: SolveRecord | None = None
         self._u_last = np.zeros(plant.nu)
         self._zero_ref = np.zeros((N, plant.ny))
         self._zero_ref.setflags(write=False)
         self._fast_theta = FastTheta(plant, N, self._zero_ref, self.qp.theta_slices[2])
+        plain = self.violation_qp is None and self.u_ref is None and self._targets is None
+        self._lean = LinearTermStep.of(self._fast_theta, self.qp.parametric, self.solver) if plain else None
 
     # ------------------------------------------------------------ construction checks
     def _model(self) -> PredictionModel:
@@ -374,7 +371,7 @@ class MPC:
         controller of the package exposes its latest record under this name, as
         :attr:`OneStepQP.last_record <perfect_control.qp.one_step.OneStepQP.last_record>` does.
         """
-        return self._last_record
+        return self._last_record if self._pending is None else self._pending[0].record
 
     def reset(self, u_prev=None) -> None:
         """Forget the remembered last input (``d = 1``): set it to ``u_prev`` (default zero)."""
@@ -389,18 +386,6 @@ class MPC:
         if y_ref is None:
             return self._zero_ref
         return as_preview(y_ref, "y_ref", self.horizon, self.plant.ny)
-
-    def _previous_input(self, u_past: np.ndarray, u_prev) -> np.ndarray:
-        if self.plant.delay > 1:
-            if u_prev is not None:
-                raise InvalidParameterError(
-                    f"u_prev is only for delay 1; with delay {self.plant.delay} the last issued input "
-                    "u(k-1) is u_past[0]. Drop u_prev or put it in u_past[0]."
-                )
-            return u_past[0]
-        if u_prev is None:
-            return self._u_last
-        return self.plant.check_input(u_prev, "u_prev")
 
     def _input_target(self, r: np.ndarray, u_ref, k: int) -> np.ndarray | None:
         """The (N, nu) input target of this step: the call's ``u_ref``, the steady-state target, or the set one."""
@@ -456,7 +441,7 @@ class MPC:
             x = p.check_state(x)
             up = p.check_history(u_past)
             r = self._reference(y_ref)
-            prev = self._previous_input(up, u_prev)
+            prev = previous_input(p, up, u_prev, self._u_last)
             theta = qp.theta(x, up, r, prev)
         if u_ref is None and self.u_ref is None and self._targets is None:
             U_ref = dq = None
@@ -482,38 +467,50 @@ class MPC:
                 q, lo, hi = self._step_vectors(theta, dq)  # None for a vector that never changes: kept
                 sol = self.solver.solve(q=q, l=lo, u=hi)
         except SolverError as exc:
-            self._last_record = exc.record
-            if not isinstance(exc, InfeasibleError):
-                raise
-            raise InfeasibleError(
-                f"MPC (N = {self.horizon}, {qp.formulation}, solver {self.solver_name!r}): the hard constraints "
-                f"admit no input sequence at this state (status {exc.status!r}). "
-                + (
-                    "The output bounds are hard; output_constraints='soft' keeps the loop running."
-                    if self.bounds.output_constraints == "hard" and self.bounds.bounded_outputs.size
-                    else "Check that the input and rate bounds are compatible with u(k-1)."
-                ),
-                exc.record,
-            ) from None
+            self._refused(exc)
         self._last_record = sol.record
-        z = sol.z
-        plan = MPCPlan._of(
-            u=qp.inputs(z),
-            record=sol.record,
-            y_ref=r,
-            u_prev=prev,
-            formulation=qp.formulation,
-            violation_record=None if first is None else first.record,
-            _qp=qp,
-            _theta=theta,
-            _z=z,
-            _weights=self.weights,
-            _bounds=self.bounds,
-            u_target=U_ref,
-            settings=self._settings,
-        )
+        plan = self._plan_of(sol, theta, r, prev, U_ref, None if first is None else first.record)
         self.last_plan = plan
         return plan
+
+    def _refused(self, exc: SolverError):
+        """Keep the record of a refused solve and raise: an infeasibility as this MPC's ``InfeasibleError``."""
+        _ = self.last_plan  # a pending step of the short path stays the last successful plan
+        self._last_record = exc.record
+        if not isinstance(exc, InfeasibleError):
+            raise exc
+        raise InfeasibleError(
+            f"MPC (N = {self.horizon}, {self.qp.formulation}, solver {self.solver_name!r}): the hard constraints "
+            f"admit no input sequence at this state (status {exc.status!r}). "
+            + (
+                "The output bounds are hard; output_constraints='soft' keeps the loop running."
+                if self.bounds.output_constraints == "hard" and self.bounds.bounded_outputs.size
+                else "Check that the input and rate bounds are compatible with u(k-1)."
+            ),
+            exc.record,
+        ) from None
+
+    def _plan_of(self, sol, theta, r, prev, U_ref=None, violation_record=None) -> MPCPlan:
+        qp = self.qp
+        return MPCPlan._of(
+            u=qp.inputs(sol.z), record=sol.record, y_ref=r, u_prev=prev, formulation=qp.formulation,
+            violation_record=violation_record, _qp=qp, _theta=theta, _z=sol.z, _weights=self.weights,
+            _bounds=self.bounds, u_target=U_ref, settings=self._settings,
+        )  # fmt: skip
+
+    @property
+    def last_plan(self) -> MPCPlan | None:
+        """The plan of the last successful :meth:`plan` or :meth:`control` (``None`` before the first)."""
+        if self._pending is not None:  # a step of the short path: its plan built now, once
+            sol, theta, r, prev = self._pending
+            self._pending = None
+            self._last_record = sol.record
+            self._last_plan = self._plan_of(sol, theta, r, prev)
+        return self._last_plan
+
+    @last_plan.setter
+    def last_plan(self, plan: MPCPlan | None) -> None:
+        self._last_plan, self._pending = plan, None
 
     def _hard_first(self, theta: np.ndarray, dq: np.ndarray | None = None):
         """Prioritised soft bounds, ``soft_stages="auto"``: solve the hard QP (the second stage with no
@@ -533,6 +530,19 @@ class MPC:
 
         For ``d = 1`` the returned input is remembered as ``u(k-1)`` of the next call.
         """
+        lean = self._lean
+        if lean is not None and u_prev is None and u_ref is None and k is None:  # the short path (mpc.lean_step)
+            try:
+                step = lean(x, u_past, y_ref, self._u_last)
+            except SolverError as exc:
+                self._refused(exc)
+            if step is not None:
+                self._pending = step  # its plan and record are built when read
+                u = step[0].z[: self.plant.nu].copy()
+                self.k += 1
+                if self.plant.delay == 1:
+                    self._u_last = u
+                return u
         u = self.plan(x, u_past, y_ref, u_prev=u_prev, u_ref=u_ref, k=k).u[0].copy()
         self.k = (self.k if k is None else k) + 1
         if self.plant.delay == 1:
@@ -553,24 +563,16 @@ class MPC:
     def settings(self) -> dict[str, Any]:
         """Every setting in use, as plain data: horizon, weights (matrices as lists), bounds (``None`` for
         an absent side), output constraints, formulation, solver. For records and result files."""
-        b = self.bounds
-
-        def side(v: np.ndarray) -> list:
-            return [None if not np.isfinite(e) else float(e) for e in v]
-
         return {
             "horizon": self.horizon,
             **self.weights.describe(),
-            **{k: side(getattr(b, k)) for k in ("u_min", "u_max", "du_min", "du_max", "y_min", "y_max")},
-            **{k: None if getattr(b, k) is None else side(getattr(b, k)) for k in ("terminal_y_min", "terminal_y_max")},
-            "output_constraints": b.output_constraints,
-            "soft_weight": b.soft_weight,
+            **self.bounds.describe(),
             "soft_stages": self.soft_stages,
             "formulation": self.formulation,
             "solver": self.solver_name,
             "solvers": self._solvers_in_use(),
             "target": self.target,
-            "u_ref": None if self.u_ref is None else _describe_target(self.u_ref),
+            "u_ref": None if self.u_ref is None else describe_target(self.u_ref),
         }
 
     def _solvers_in_use(self) -> dict[str, str]:
@@ -590,4 +592,3 @@ class MPC:
             + (f" ({', '.join(sorted(set(self._solvers_in_use().values())))})" if self.solver_name == "auto" else "")
             + ")"
         )
-

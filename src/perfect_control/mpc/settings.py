@@ -185,6 +185,19 @@ class MPCBounds:
             finite = finite if side is None else finite | np.isfinite(side)
         return np.flatnonzero(finite)
 
+    def describe(self) -> dict[str, Any]:
+        """The bounds as plain data (lists, ``None`` for an absent side), for records and result files."""
+
+        def side(v: np.ndarray) -> list:
+            return [None if not np.isfinite(e) else float(e) for e in v]
+
+        out: dict[str, Any] = {
+            k: side(getattr(self, k)) for k in ("u_min", "u_max", "du_min", "du_max", "y_min", "y_max")
+        }
+        for k in ("terminal_y_min", "terminal_y_max"):
+            out[k] = None if getattr(self, k) is None else side(getattr(self, k))
+        return {**out, "output_constraints": self.output_constraints, "soft_weight": self.soft_weight}
+
     def output_bound_arrays(self, horizon: int) -> tuple[np.ndarray, np.ndarray]:
         """``(lo, hi)``, each (N, ny): the bounds on ``y(k+d+i)``, the terminal ones intersected at the last row."""
         lo, hi = np.tile(self.y_min, (horizon, 1)), np.tile(self.y_max, (horizon, 1))

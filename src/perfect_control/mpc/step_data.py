@@ -17,8 +17,9 @@ import math
 import numpy as np
 
 from ..core.plant import Plant
+from ..errors import InvalidParameterError
 
-__all__ = ["FastTheta"]
+__all__ = ["FastTheta", "previous_input"]
 
 _ndarray = np.ndarray
 _isfinite = math.isfinite
@@ -42,8 +43,10 @@ class FastTheta:
         self._zero_ref = zero_ref
         self._ref_slice = ref_slice
 
-    def __call__(self, x, u_past, y_ref, u_last: np.ndarray):
-        """``(theta, y_ref preview, u(k-1))``, or ``None`` when an argument needs the full checks."""
+    def parts(self, x, u_past, y_ref, u_last: np.ndarray):
+        """``(x, vec(u_past), vec(Y_ref), u(k-1), preview)`` of exact-shape arguments, or ``None`` when an
+        argument needs the full checks; ``preview`` is the (N, ny) reference, ``None`` when it is a view of
+        ``theta`` still to be stacked (finiteness is not tested here)."""
         if not (type(x) is _ndarray and x.shape == (self.n,) and x.dtype.kind == "f"):
             return None
         if self.d > 1:
@@ -56,16 +59,38 @@ class FastTheta:
         else:
             return None
         if y_ref is None:
-            ref, r = self._r0, self._zero_ref
-        elif type(y_ref) is _ndarray and y_ref.dtype.kind == "f" and y_ref.shape == (self.N, self.ny):
-            ref, r = y_ref.reshape(-1), None
-        elif type(y_ref) is _ndarray and y_ref.dtype.kind == "f" and y_ref.shape == (self.ny,):
-            ref, r = np.tile(y_ref, self.N), None
-        else:
+            return x, history, self._r0, prev, self._zero_ref
+        if type(y_ref) is _ndarray and y_ref.dtype.kind == "f" and y_ref.shape == (self.N, self.ny):
+            return x, history, y_ref.reshape(-1), prev, None
+        if type(y_ref) is _ndarray and y_ref.dtype.kind == "f" and y_ref.shape == (self.ny,):
+            return x, history, np.tile(y_ref, self.N), prev, None
+        return None
+
+    def __call__(self, x, u_past, y_ref, u_last: np.ndarray):
+        """``(theta, y_ref preview, u(k-1))``, or ``None`` when an argument needs the full checks."""
+        parts = self.parts(x, u_past, y_ref, u_last)
+        if parts is None:
             return None
+        x, history, ref, prev, r = parts
         theta = _concatenate((x, history, ref, prev))
         if not _isfinite(theta.dot(theta)):  # NaN/inf (or entries beyond 1e154): the full checks name it
             return None
-        if r is None:  # a view of theta, which is this step's own array
-            r = theta[self._ref_slice].reshape(self.N, self.ny)
-        return theta, r, theta[theta.size - self.nu :]
+        return theta, (self.preview(theta) if r is None else r), theta[theta.size - self.nu :]
+
+    def preview(self, theta: np.ndarray) -> np.ndarray:
+        """The (N, ny) reference preview of ``theta``, a view (``theta`` is the step's own array)."""
+        return theta[self._ref_slice].reshape(self.N, self.ny)
+
+
+def previous_input(plant: Plant, u_past: np.ndarray, u_prev, u_last: np.ndarray) -> np.ndarray:
+    """``u(k-1)`` of a step: ``u_past[0]`` for ``d > 1`` (no ``u_prev`` then), else ``u_prev`` or the last input."""
+    if plant.delay > 1:
+        if u_prev is not None:
+            raise InvalidParameterError(
+                f"u_prev is only for delay 1; with delay {plant.delay} the last issued input "
+                "u(k-1) is u_past[0]. Drop u_prev or put it in u_past[0]."
+            )
+        return u_past[0]
+    if u_prev is None:
+        return u_last
+    return plant.check_input(u_prev, "u_prev")

@@ -38,7 +38,14 @@ from ..core.plant import Plant
 from ..errors import InvalidParameterError
 from .terminal import steady_state_map
 
-__all__ = ["TARGETS", "steady_state_target", "SteadyStateTarget", "input_target_q", "as_input_target"]
+__all__ = [
+    "TARGETS",
+    "steady_state_target",
+    "SteadyStateTarget",
+    "input_target_q",
+    "as_input_target",
+    "describe_target",
+]
 
 #: The names ``MPC(..., target=...)`` accepts.
 TARGETS = ("steady-state",)
@@ -52,9 +59,7 @@ def _dc_gain(plant: Plant) -> np.ndarray | None:
     return plant.C @ np.linalg.solve(K, plant.B)
 
 
-def steady_state_target(
-    plant: Plant, r, Q=None, u_min=None, u_max=None
-) -> tuple[np.ndarray, np.ndarray]:
+def steady_state_target(plant: Plant, r, Q=None, u_min=None, u_max=None) -> tuple[np.ndarray, np.ndarray]:
     """``(x_s, u_s)``: the steady state whose output is closest to ``r`` within the input bounds.
 
     Parameters
@@ -168,3 +173,10 @@ def input_target_q(R: np.ndarray, U_ref: np.ndarray, n_z: int) -> np.ndarray:
     N, nu = U_ref.shape
     dq[: N * nu] = -2.0 * (U_ref @ R.T).reshape(-1)
     return dq
+
+
+def describe_target(u_ref) -> list | str:
+    """An input target as plain data: its rows, or ``"callable <name>"``."""
+    if callable(u_ref):
+        return f"callable {getattr(u_ref, '__qualname__', type(u_ref).__name__)}"
+    return u_ref.tolist()

@@ -35,15 +35,25 @@ from .kkt import KKTPoint, refine_on_active_set
 
 __all__ = ["Assessment", "AnswerChecker"]
 
-_sqrt = math.sqrt
-_max = np.maximum.reduce
+_ACCEPTED, _NEEDS_COMPLEMENTARITY = 0, 2  # the codes of solvers.certificate_kernel (checked by the tests)
+_certify = None  # solvers.certificate_kernel.certify, imported at the first check (numba's import is slow)
+
+
+def _load_certify():
+    global _certify
+    from .certificate_kernel import certify
+
+    _certify = certify
+    return certify
 
 #: Above this many entries a sparse block of ``A`` (density at most :data:`_SPARSE_DENSITY`) is multiplied
 #: as CSR in the per-step checks.
 _DENSE_PRODUCT_MAX = 20_000
 _SPARSE_DENSITY = 0.1
-#: Up to this many entries a vector's largest entry is taken through a Python list (cheaper than numpy there).
-_LIST_MAX = 64
+#: Above this many variables the certificate's ``Pz`` is one BLAS/scipy product before the compiled pass
+#: (which then does the rest); below, the pass computes it too (one call instead of two).
+_PZ_OUTSIDE = 32
+_EMPTY = np.zeros(0)
 
 
 class AnswerChecker:
@@ -144,26 +154,26 @@ class AnswerChecker:
         self.l_clipped = np.maximum(self.l, -BOUND_CLIP)
         self.u_clipped = np.minimum(self.u, BOUND_CLIP)
         m, n = self.A.shape
-        # [P, A'; A, 0; -A, 0] [z; y] = [Pz + A'y; Az; -Az]: the per-step path's one product, unless A is large
-        # and sparse (a condensed MPC's bounds, A = I): then P dense and A as CSR
-        sparse_A = self.A.size > _DENSE_PRODUCT_MAX and np.count_nonzero(self.A) <= _SPARSE_DENSITY * self.A.size
-        self._K = None
-        if sparse_A:
-            self._A_csr = sp.csr_matrix(self.A)
-            self._At_csr = sp.csr_matrix(self.A.T)
-        else:
-            zeros = np.zeros((m, m))
-            self._K = np.ascontiguousarray(np.block([[self.P, self.A.T], [self.A, zeros], [-self.A, zeros]]))
-            self._K_eq = self._K[: n + m]  # its first rows: [Pz + A'y; Az] (C order, a view)
-            self._K_abs_top = np.abs(self._K[:n])  # [|P|, |A'|]: the rounding floor of Pz + A'y
+        # the per-step certificate's operands (solvers.certificate_kernel): P and A in CSR form; above
+        # _PZ_OUTSIDE variables the product Pz is taken by BLAS (dense) or scipy (sparse) before the pass
+        P_csr = sp.csr_matrix(self.P)
+        A_csr = sp.csr_matrix(self.A)
+        self._P_csr = (P_csr.data, P_csr.indices, P_csr.indptr)
+        self._A_csr = (A_csr.data, A_csr.indices, A_csr.indptr)
+        self._Pz_outside = n > _PZ_OUTSIDE
+        self._P_product = self.P if P_csr.nnz > _SPARSE_DENSITY * max(self.P.size, 1) else P_csr
         self._row_norms = np.linalg.norm(self.A, axis=1)
         self._sqrt_nz = math.sqrt(max(problem.n_variables, 1))
         self._rounding, self._P_norm, self._At_norm = rounding_constants(self.P, self.A)
         self._A_norm = float(np.abs(self.A).sum(axis=1).max(initial=0.0))  # ||A||_inf, for the violation floor
         self._P_lambda_max: float | None = None
-        self._P_identity = bool(np.array_equal(self.P, np.eye(self.P.shape[0])))
         self._q_norm = math.sqrt(self.q.dot(self.q))
         self._violation_factor = violation_floor(1.0, self._rounding, self._A_norm)
+        # [c_v, gamma, ||P||, ||A'||, sqrt(nz), dual_tolerance, mu, ||q||] of the certificate (the last two per call)
+        self._constants = np.array(
+            [self._violation_factor, self._rounding, self._P_norm, self._At_norm, self._sqrt_nz, self.dual_tolerance,
+             0.0, 0.0]
+        )  # fmt: skip
         self._mu: float | None = None  # curvature, computed at the first check that needs it
         self._singular: tuple[float, np.ndarray | None] | None = None  # (mu_plus, kernel), when mu = 0
         self._set_rows(np.zeros(0, dtype=int), np.arange(self.l.size))  # the rows mu was computed for
@@ -286,101 +296,57 @@ class AnswerChecker:
 
     # ------------------------------------------------------------------ the checks
     def quick_accept(
-        self, z: np.ndarray, y: np.ndarray, objective: float | None = None
+        self, z: np.ndarray, y: np.ndarray, objective: float | None = None, *, n_box: int = 0
     ) -> tuple[float, float, float, float] | None:
         """The per-step path of :meth:`assess`: ``(estimate, violation, stationarity, objective)`` if a cheap bound
         accepts ``(z, y)``, else ``None`` (the answer then goes to :meth:`assess`, which may still accept it).
 
-        Everything is computed from the point, in a few matrix-vector
-        products: ``Az``, ``r = Pz + q + A'y``. Accepted when the violation of
+        Everything is computed from the point, in one compiled pass over
+        ``P`` and ``A`` (:func:`~perfect_control.solvers.certificate_kernel.certify`,
+        which states the arithmetic): ``Az``, ``r = Pz + q + A'y``. Accepted when the violation of
         ``l <= Az <= u`` is at the rounding floor
         (:func:`~perfect_control.solvers.checks.violation_floor`; its 2-norm
         against ``sqrt(m)`` floors), the curvature ``mu`` is positive, and
         ``(||r||_2 + sqrt(nz) delta) / mu`` (``delta`` the rounding floor,
-        :func:`~perfect_control.solvers.checks.residual_floor`) plus the
+        :func:`~perfect_control.solvers.checks.residual_floor`, or the elementwise floor of the products when
+        that one is too pessimistic) plus the
         complementarity term is at most ``dual_tolerance * max(1, ||z||_inf)``; that term is
         first bounded by the largest gap ``g_i`` of a row with ``y_i != 0``
         (each row's term is a minimum that includes ``g_i``; for an
         active-set answer, whose multipliers vanish off its working set, it
-        is the rounding of the active rows), and computed only when that bound
+        is the rounding of the active rows), and computed here only when that bound
         is too loose. NaN or inf anywhere gives ``None``. The figures returned (for the record) are
-        the largest violation and ``||r||_inf``; the objective is computed
-        from the point unless the solver's own value at that point is given
-        (``objective``: DAQP's, which is not evidence and is not used in any test).
+        the largest violation and ``||r||_inf``; the objective ``1/2 z'Pz + q'z`` is computed
+        from the point (``objective``, a solver's own value, is not evidence and is ignored).
+
+        ``n_box``: rows ``i < n_box`` are the bounds ``l_i <= z_i <= u_i`` of the first variables; ``z`` is
+        first moved onto them in place (an active-set solver meets an active bound only to its rounding).
         """
-        n, m = z.size, y.size
-        zz = z.dot(z)
-        equalities = self.l is self.u  # every row an equality (one array, as the one-step plans pass)
-        q_norm = self._q_norm
-        if self._K is not None:  # one product: [P, A'; A, 0; -A, 0] [z; y] = [Pz + A'y; Az; -Az]
-            zy = np.concatenate((z, y)) if m else z
-            w = (self._K_eq if equalities else self._K).dot(zy)  # (only [Pz + A'y; Az] for equality rows)
-            if objective is None:  # z'Pz = z'(Pz + A'y) - (Az)'y
-                zPz = zz if self._P_identity else z.dot(w[:n]) - (w[n : n + m].dot(y) if m else 0.0)
-            r = w[:n]
-            if equalities:
-                e = w[n:]
-                e -= self.l
-            else:
-                above, below = w[n : n + m], w[n + m :]
-                above -= self.u_clipped  # > 0: an upper side violated
-                below += self.l_clipped  # > 0: a lower side violated
-        else:  # a large, sparse A: P dense, A and A' as CSR
-            r = self.P.dot(z)
-            r += self._At_csr.dot(y)
-            Az = self._A_csr.dot(z)
-            zPz = z.dot(r) - Az.dot(y)  # computed here: a few products against the sparse ones
-            if equalities:
-                e = Az - self.l
-            else:
-                above, below = Az - self.u_clipped, self.l_clipped - Az
-        if q_norm:
-            r += self.q
-        z_norm = _sqrt(zz)
-        floor = self._violation_factor * z_norm  # violation_floor(||z||), see checks
-        if equalities:  # the signed residual of the rows: its root mean square against the floor
-            if not e.dot(e) <= e.size * floor * floor:  # rounding only; also NaN / inf
-                return None
-            worst = (max(map(abs, e.tolist())) if m <= _LIST_MAX else float(np.abs(e).max())) if m else 0.0
-        else:
-            high, low = (_max(above), _max(below)) if m else (0.0, 0.0)  # the largest violations (NaN propagates)
-            worst = high if high > low else low
-            if not (high <= floor and low <= floor):  # beyond the floor in a row, or NaN: the root-mean-square test
-                e = np.maximum(above, below)
-                np.maximum(e, 0.0, out=e)
-                if not e.dot(e) <= e.size * floor * floor:  # rounding only; also NaN / inf
-                    return None
-                worst = float(e.max())
         mu = self._mu if (self._mu is not None and not self._bounds_changed) else self.curvature()
-        if not mu > 0.0:  # singular P, or not computed
-            return None
-        y_norm = _sqrt(y.dot(y)) if m else 0.0
-        delta = self._rounding * (self._P_norm * z_norm + q_norm + self._At_norm * y_norm)  # residual_floor
-        dtol = self.dual_tolerance
-        if zz > 1.0:  # the limit of the class docstring, dual_tolerance x max(1, ||z||_inf), as assess applies it
-            z_inf = _max(np.abs(z))
-            dtol = dtol * z_inf if z_inf > 1.0 else dtol
-        estimate = (_sqrt(r.dot(r)) + self._sqrt_nz * delta) / mu
-        if not estimate <= dtol and self._K is not None and estimate == estimate:
-            # The norm products of that floor are pessimistic on large data (seen: an estimate of 4e-6 for
-            # ||r|| = 3e-10 on mu = 3e-3): the floor from the terms themselves, gamma (|P||z| + |A'||y| + |q|)
-            # (the elementwise rounding of the product, sqrt(k) eps as everywhere here), one more product.
-            t = self._K_abs_top.dot(np.abs(zy))
-            estimate = (_sqrt(r.dot(r)) + self._rounding * (_sqrt(t.dot(t)) + q_norm)) / mu
-        if not equalities and m and estimate <= dtol:
-            # The complementarity term is at most the largest gap g_i of a row with y_i != 0 (each row's term
-            # is a min that includes g_i): a few vector operations, exact for an active-set answer, whose
-            # multipliers vanish off its working set. Only if that bound is too loose the term itself is paid.
-            gap = -min((above * (y > 0)).min(), (below * (y < 0)).min())
-            bound = estimate + (gap if gap > 0.0 else 0.0)
-            estimate = bound if bound <= dtol else estimate + self._complementarity(z, y, mu)
-        if not estimate <= dtol:  # also NaN
-            return None
-        violation = worst if worst > 0.0 else 0.0
-        stationarity = (max(map(abs, r.tolist())) if n <= _LIST_MAX else float(np.abs(r).max())) if n else 0.0
-        if objective is None:
-            objective = 0.5 * zPz + self.q.dot(z)
-        return estimate, violation, stationarity, objective
+        equalities = self.l is self.u  # every row an equality (one array, as the one-step plans pass)
+        lo, hi = (self.l, self.l) if equalities else (self.l_clipped, self.u_clipped)
+        c = self._constants
+        c[6] = mu
+        c[7] = self._q_norm
+        if self._Pz_outside:  # large: the product by BLAS / scipy, after the move onto the box
+            if n_box:
+                zb = z[:n_box]
+                np.minimum(zb, hi[:n_box], out=zb)
+                np.maximum(zb, lo[:n_box], out=zb)
+            Pz = self._P_product.dot(z)
+            n_box = 0
+        else:
+            Pz = _EMPTY
+        code, estimate, violation, stationarity, value = (_certify or _load_certify())(
+            z, y, *self._P_csr, Pz, *self._A_csr, self.q, lo, hi, equalities, n_box, c
+        )
+        if code == _ACCEPTED:
+            return estimate, violation, stationarity, value
+        if code == _NEEDS_COMPLEMENTARITY:  # the gap bound was too loose: the term itself
+            estimate = estimate + self._complementarity(z, y, mu)
+            if estimate <= self.dual_tolerance * max(1.0, float(np.abs(z).max(initial=0.0))):
+                return estimate, violation, stationarity, value
+        return None
 
     def refine(self, z: np.ndarray, y: np.ndarray) -> KKTPoint | None:
         """:func:`~perfect_control.solvers.kkt.refine_on_active_set` on the current data and tolerances."""

@@ -18,6 +18,7 @@ from __future__ import annotations
 import copy
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, fields, replace
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -139,6 +140,28 @@ def fast_record(*values: Any) -> SolveRecord:
     return record
 
 
+class _SolutionRecordedLater:
+    """Mixed into :class:`QPSolution` by :func:`solution_recorded_later`: ``record`` built when first read."""
+
+    @cached_property
+    def record(self) -> SolveRecord:
+        return fast_record(*self.__dict__.pop("_record_values"))
+
+
+def solution_recorded_later(z: np.ndarray, dual: np.ndarray | None, values: tuple) -> QPSolution:
+    """A :class:`QPSolution` of an accepted answer whose :class:`SolveRecord` is built from ``values`` (its
+    eleven fields, in order) when ``record`` is first read: the per-step path of a controller that keeps
+    only the latest record pays for it only when someone looks. The same object otherwise (equality,
+    copies and pickles read the record)."""
+    solution = _new(_LaterSolution)
+    solution.__dict__.update(z=z, dual=dual, _record_values=values)
+    return solution
+
+
+#: The instance attributes over the class's methods that a restored solver's first solve removes.
+_ONCE = ("solve", "solve_linear_term")
+
+
 def _noted(record: SolveRecord, note: str) -> SolveRecord:
     return replace(record, status=f"{record.status}; {note}")
 
@@ -150,6 +173,21 @@ class QPSolution:
     z: np.ndarray
     dual: np.ndarray | None
     record: SolveRecord
+
+    @classmethod
+    def fast(cls, z: np.ndarray, dual: np.ndarray | None, record: SolveRecord) -> QPSolution:
+        """``QPSolution(z, dual, record)`` without the frozen dataclass's ``object.__setattr__`` per field (the
+        per-step path of the adapters; the same object)."""
+        solution = _new(cls)
+        solution.__dict__.update(z=z, dual=dual, record=record)
+        return solution
+
+
+class _LaterSolution(_SolutionRecordedLater, QPSolution):
+    __slots__ = ()
+
+    def __reduce__(self):
+        return QPSolution, (self.z, self.dual, self.record)
 
 
 class QPSolver(ABC):
@@ -187,7 +225,7 @@ class QPSolver(ABC):
         return ""
 
     def __getstate__(self) -> dict:
-        state = {k: v for k, v in self.__dict__.items() if k not in self._handles and k != "solve"}
+        state = {k: v for k, v in self.__dict__.items() if k not in self._handles and k not in _ONCE}
         pending = state.pop("_pending", None)  # a copy of a copy not solved since: carry the same point
         state["_carried"] = pending[0] if pending is not None else self._warm_point()
         return state
@@ -200,13 +238,15 @@ class QPSolver(ABC):
         if note:  # the next solve's record says so (an instance attribute over the class's solve, once)
             self._pending = (carried, note)
             self.solve = self._first_solve_after_restore
+            self.solve_linear_term = self._first_linear_solve_after_restore
 
     def __copy__(self) -> QPSolver:
         return copy.deepcopy(self)
 
     def _first_solve_after_restore(self, q=None, l=None, u=None) -> QPSolution:
         note = self._pending[1]
-        del self.solve  # from now on the class's own solve, with no extra work per step
+        for name in _ONCE:  # from now on the class's own solve, with no extra work per step
+            self.__dict__.pop(name, None)
         self._pending = None
         try:
             solution = type(self).solve(self, q, l, u)
@@ -215,6 +255,9 @@ class QPSolver(ABC):
                 exc.record = _noted(exc.record, note)
             raise
         return replace(solution, record=_noted(solution.record, note))
+
+    def _first_linear_solve_after_restore(self, q: np.ndarray, q_norm: float | None = None) -> QPSolution:
+        return self._first_solve_after_restore(q=q)
 
     @property
     def primal_tolerance(self) -> float:
@@ -234,6 +277,11 @@ class QPSolver(ABC):
         u: np.ndarray | None = None,
     ) -> QPSolution:
         """Solve with the given vectors (``None`` keeps the previous ones); warm started where supported."""
+
+    def solve_linear_term(self, q: np.ndarray, q_norm: float | None = None) -> QPSolution:
+        """:meth:`solve` with only ``q`` new (a condensed MPC's step); ``q_norm = ||q||_2`` when the caller has
+        it. An adapter may take a shorter path here; the answer is checked as in every solve."""
+        return self.solve(q=q)
 
 
 @dataclass(frozen=True)

@@ -76,7 +76,7 @@ import numpy as np
 from ..errors import InvalidParameterError, InvalidTypeError, SolverError
 from .backend import split_box_rows
 from .checker import AnswerChecker
-from .contract import BOUND_CLIP, QPProblem, QPSolution, QPSolver, fast_record
+from .contract import BOUND_CLIP, QPProblem, QPSolution, QPSolver, fast_record, solution_recorded_later
 from .exit_codes import DAQP_EXIT_FLAGS, DAQP_INFEASIBLE, exit_text
 from .silence import silenced
 
@@ -99,8 +99,11 @@ _OPTIMAL = 1
 _SOFT_OPTIMAL = 2
 _EQUALITY = 5  # DAQP's sense bits ACTIVE | IMMUTABLE
 _isfinite = math.isfinite
+_sqrt = math.sqrt
 _clock = time.perf_counter
 _record = fast_record
+_solution = QPSolution.fast
+_later = solution_recorded_later
 
 
 def _settings_of(options: dict, name: str) -> dict:
@@ -239,6 +242,8 @@ class DAQPSolver(QPSolver):
     # ------------------------------------------------------------ per step
     def solve(self, q=None, l=None, u=None) -> QPSolution:
         """Update what changed (``Model.update``), solve warm started from the last working set, check."""
+        if l is None and u is None and q is not None and not self._resend:
+            return self.solve_linear_term(q)
         checker = self.checker
         checker.take(q, l, u)
         if self._resend:
@@ -263,13 +268,62 @@ class DAQPSolver(QPSolver):
             code = model.update(f=q)
         else:
             code = 0
+        self._refuse_update(code)
+        return self._judge(*model.solve(), t0)  # DAQP's solve prints nothing (its set-up is silenced)
+
+    def solve_linear_term(self, q: np.ndarray, q_norm: float | None = None) -> QPSolution:
+        """:meth:`solve` when only ``q`` changes (a condensed MPC's step): the same steps, fewer branches.
+
+        The record of an accepted answer is built when first read
+        (:func:`~perfect_control.solvers.contract.solution_recorded_later`).
+        """
+        if self._resend:
+            return self.solve(q=q)
+        checker = self.checker
+        if q_norm is None:
+            q_norm = _sqrt(q.dot(q))
+        checker.q = q
+        checker._q_norm = q_norm  # (what take computes)
+        if not _isfinite(q_norm) and not np.isfinite(q).all():
+            self._resend = True
+            raise SolverError(
+                f"{self.name} refused the data of this solve: q holds NaN or inf (the step's data overflowed: "
+                "rescale the plant's units)."
+            )
+        model = self._model
+        t0 = _clock()
+        code = model.update(f=q)
+        if code < 0:
+            self._refuse_update(code)
+        z, fval, flag, info = model.solve()
+        if flag == _OPTIMAL and self._identity:  # the per-step path: the certificate moves z onto the box
+            lam = info["lam"]
+            self._lam = lam
+            accepted = checker.quick_accept(z, lam, n_box=self._ms)
+            if accepted is not None:
+                estimate, violation, stationarity, objective = accepted
+                return _later(z, lam, (
+                    self.name, "optimal", True, info["iterations"], objective, violation, stationarity,
+                    _clock() - t0, {"exitflag": flag, "solve_time": info["solve_time"]}, estimate, "",
+                ))  # fmt: skip
+        return self._judge(z, fval, flag, info, t0, tried=flag == _OPTIMAL and self._identity)
+
+    def _refuse_update(self, code: int) -> None:
+        """Raise when DAQP's ``update`` refused the data (``code < 0``); the next solve sends everything again."""
         if code < 0:
             self._resend = True
             why = self._beyond_infinity() or "check that l <= u in every row."
             raise SolverError(f"{self.name} refused the data of this solve (DAQP's update returned {code}): {why}")
         self._resend = False
-        z, fval, flag, info = model.solve()  # DAQP's solve prints nothing (its set-up is silenced)
-        if self._ms:  # onto the simple bounds: DAQP meets an active one only to its rounding (~1e-14 seen)
+
+    def _judge(self, z: np.ndarray, fval: float, flag: int, info: dict, t0: float, tried: bool = False) -> QPSolution:
+        """The answer of ``Model.solve`` checked from the point: accepted with its record, or raised
+        (``tried``: :meth:`~perfect_control.solvers.checker.AnswerChecker.quick_accept` refused it already)."""
+        checker = self.checker
+        # onto the simple bounds: DAQP meets an active one only to its rounding (~1e-14 seen); with DAQP's
+        # rows those of A (identity order) the certificate's pass does it
+        n_box = self._ms if self._identity and flag == _OPTIMAL else 0
+        if self._ms and not n_box:
             zb = z[: self._ms]
             np.minimum(zb, self._box[0], out=zb)
             np.maximum(zb, self._box[1], out=zb)
@@ -277,15 +331,15 @@ class DAQPSolver(QPSolver):
         lam = info["lam"]
         self._lam = lam
         y = lam if self._identity else self._duals(lam)
-        if flag == _OPTIMAL:
-            accepted = checker.quick_accept(z, y, fval)
+        if flag == _OPTIMAL and not tried:
+            accepted = checker.quick_accept(z, y, n_box=n_box)
             if accepted is not None:  # the per-step path
                 estimate, violation, stationarity, objective = accepted
                 record = _record(
                     self.name, "optimal", True, info["iterations"], objective, violation, stationarity,
                     _clock() - t0, {"exitflag": flag, "solve_time": info["solve_time"]}, estimate, "",
                 )  # fmt: skip
-                return QPSolution(z, y, record)
+                return _solution(z, y, record)
         status = f"DAQP exit flag {flag} ({exit_text(DAQP_EXIT_FLAGS, flag)})"
         ok = flag in (_OPTIMAL, _SOFT_OPTIMAL)
         if not ok and self._beyond_infinity():  # not an infeasibility: data DAQP cannot represent

@@ -1,0 +1,31 @@
+"""The short step's linear term as one compiled pass (numba): ``q(theta)`` and two norms at once.
+
+.. math::  q = q_0 + Q_\\theta\\, \\theta,
+
+with ``theta . theta`` returned for the finiteness test (NaN and inf
+propagate through it) and ``q . q`` for the certificate's rounding floor.
+Used by :class:`~perfect_control.mpc.lean_step.LinearTermStep` (imported
+there at the first controller that uses it: numba's import is slow).
+"""
+
+from __future__ import annotations
+
+from numba import njit
+
+__all__ = ["theta_and_q"]
+
+
+@njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
+def theta_and_q(theta, q_map, q0, q):  # pragma: no cover - compiled
+    """``q = q0 + q_map theta`` written into ``q``; returns ``(theta . theta, q . q)``."""
+    ss = 0.0
+    for j in range(theta.size):
+        ss += theta[j] * theta[j]
+    qq = 0.0
+    for i in range(q0.size):
+        s = q0[i]
+        for j in range(theta.size):
+            s += q_map[i, j] * theta[j]
+        q[i] = s
+        qq += s * s
+    return ss, qq
