@@ -299,4 +299,3 @@ class AgreementReport:
             cells[names.index("ignored_bounds")] = ";".join(m.ignored_bounds)
             body.append([self.plant, *cells])
         return write_csv(path, ["plant", *names], body)
-

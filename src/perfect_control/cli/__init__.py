@@ -1,2 +1,1 @@
-"""The ``perfect-control`` console script: argument parser, one function per subcommand, ``main``.
-"""
+"""The ``perfect-control`` console script: argument parser, one function per subcommand, ``main``."""

@@ -9,8 +9,8 @@ state: per step only
 
 changes. :meth:`~perfect_control.mpc.controller.MPC.control` then runs this
 short path: the exact-shape arguments read by
-:meth:`~perfect_control.mpc.step_data.FastTheta.parts` and stacked into ``theta``,
-``q`` in one compiled pass (:func:`~perfect_control.mpc.step_kernel.theta_and_q`,
+:meth:`~perfect_control.mpc.step_data.FastTheta.parts`, ``theta`` and
+``q`` stacked in one compiled pass (:func:`~perfect_control.mpc.step_kernel.theta_and_q`,
 for maps up to :data:`COMPILED_MAX` entries; numpy's product above), and the
 solver's :meth:`~perfect_control.solvers.contract.QPSolver.solve_linear_term`,
 which checks the answer from the returned point as every solve does
@@ -50,12 +50,13 @@ class LinearTermStep:
     Built by :meth:`of` when the parametric QP's ``l`` and ``u`` never change.
     """
 
-    __slots__ = ("_theta", "_q_map", "_q0", "_solver", "_kernel")
+    __slots__ = ("_theta", "_q_map", "_q0", "_width", "_solver", "_kernel")
 
     def __init__(self, fast_theta: FastTheta, parametric: ParametricQP, solver: QPSolver) -> None:
         self._theta = fast_theta
         self._q_map = np.ascontiguousarray(parametric.q_map)
         self._q0 = np.array(parametric.problem.q, dtype=np.float64)
+        self._width = self._q_map.shape[1]
         self._solver = solver  # (its method looked up per call: a restored copy's first solve says so)
         self._kernel = None
         if self._q_map.size <= COMPILED_MAX:
@@ -75,12 +76,12 @@ class LinearTermStep:
         if parts is None:
             return None
         x, history, ref, prev, r = parts
-        theta = _concatenate((x, history, ref, prev))
         if self._kernel is not None:
-            q = _empty(self._q0.size)
-            ss, qq = self._kernel(theta, self._q_map, self._q0, q)
+            theta, q = _empty(self._width), _empty(self._q0.size)
+            ss, qq = self._kernel(x, history, ref, prev, self._q_map, self._q0, theta, q)
             q_norm = _sqrt(qq)
         else:
+            theta = _concatenate((x, history, ref, prev))
             ss = theta.dot(theta)
             q = self._q_map.dot(theta)
             q += self._q0

@@ -1,6 +1,7 @@
-"""The short step's linear term as one compiled pass (numba): ``q(theta)`` and two norms at once.
+"""The short step's data as one compiled pass (numba): ``theta``, ``q(theta)`` and two norms at once.
 
-.. math::  q = q_0 + Q_\\theta\\, \\theta,
+.. math::  \\theta = [x;\\ \\mathrm{vec}(u_{past});\\ \\mathrm{vec}(Y_{ref});\\ u(k-1)], \\qquad
+           q = q_0 + Q_\\theta\\, \\theta,
 
 with ``theta . theta`` returned for the finiteness test (NaN and inf
 propagate through it) and ``q . q`` for the certificate's rounding floor.
@@ -16,8 +17,14 @@ __all__ = ["theta_and_q"]
 
 
 @njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
-def theta_and_q(theta, q_map, q0, q):  # pragma: no cover - compiled
-    """``q = q0 + q_map theta`` written into ``q``; returns ``(theta . theta, q . q)``."""
+def theta_and_q(x, history, reference, previous, q_map, q0, theta, q):  # pragma: no cover - compiled
+    """``theta = [x; history; reference; previous]`` and ``q = q0 + q_map theta`` written into ``theta`` and
+    ``q``; returns ``(theta . theta, q . q)``."""
+    k = 0
+    for part in (x, history, reference, previous):
+        for j in range(part.size):
+            theta[k] = part[j]
+            k += 1
     ss = 0.0
     for j in range(theta.size):
         ss += theta[j] * theta[j]

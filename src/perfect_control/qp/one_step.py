@@ -324,6 +324,4 @@ class OneStepQP:
     def __repr__(self) -> str:
         bounds = ", bounded" if self._bounded else ""
         used = f" ({', '.join(self.solver_names)})" if self.solver_name == "auto" else ""
-        return (
-            f"OneStepQP({self.plant!r}, formulation={self.formulation!r}, solver={self.solver_name!r}{used}{bounds})"
-        )
+        return f"OneStepQP({self.plant!r}, formulation={self.formulation!r}, solver={self.solver_name!r}{used}{bounds})"

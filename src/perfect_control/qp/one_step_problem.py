@@ -115,8 +115,6 @@ FORMULATION_ERROR: dict[str, str] = {
 DEFAULT_TIKHONOV_EPS = 1e-6
 
 
-
-
 @dataclass(frozen=True)
 class OneStepProblem:
     """The one-step QP(s) of eq. (12) for a plant, in one formulation.

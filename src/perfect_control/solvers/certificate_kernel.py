@@ -60,13 +60,15 @@ NEEDS_COMPLEMENTARITY = 2
 
 
 @njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
-def certify(
-    z, y, P_data, P_indices, P_indptr, Pz, A_data, A_indices, A_indptr, q, lo, hi, equalities, n_box, constants
-):  # pragma: no cover  # noqa: E501
+def certify(  # pragma: no cover - compiled
+    z, y, P_dense, P_data, P_indices, P_indptr, Pz, A_data, A_indices, A_indptr, q, lo, hi, equalities, n_box, constants
+):
     """``(code, estimate, violation, stationarity, objective)`` of the answer ``(z, y)`` (see the module).
 
-    ``P`` (the full symmetric matrix) and ``A`` in CSR form (``data, indices, indptr``); ``Pz`` the product
-    ``P z`` when the caller computed it (after any move onto the box: then ``n_box = 0``), else empty;
+    ``P`` (the full symmetric matrix) dense in ``P_dense`` when the caller keeps it so (small problems: its
+    loops vectorise), else of shape (0, 0); always in CSR form (``data, indices, indptr``), as ``A``; ``Pz``
+    the product ``P z`` when the caller computed it (after any move onto the box: then ``n_box = 0``), else
+    empty;
     ``lo``/``hi`` the clipped bounds (``l`` for both when ``equalities``);
     ``constants = [c_v, gamma, ||P||, ||A'||, sqrt(n), dual_tolerance, mu, ||q||]``.
     ``z`` is moved onto the box of its first ``n_box`` variables in place.
@@ -152,9 +154,14 @@ def certify(
     rr = 0.0
     r_inf = 0.0
     given = Pz.size == n
+    dense = P_dense.shape[0] == n and n > 0
     for i in range(n):
         if given:
             s = Pz[i]
+        elif dense:
+            s = 0.0
+            for j in range(n):
+                s += P_dense[i, j] * z[j]
         else:
             s = 0.0
             for p in range(P_indptr[i], P_indptr[i + 1]):
@@ -183,8 +190,12 @@ def certify(
         t = np.zeros(n)
         for i in range(n):
             s = 0.0
-            for p in range(P_indptr[i], P_indptr[i + 1]):
-                s += abs(P_data[p] * z[P_indices[p]])
+            if dense:
+                for j in range(n):
+                    s += abs(P_dense[i, j] * z[j])
+            else:
+                for p in range(P_indptr[i], P_indptr[i + 1]):
+                    s += abs(P_data[p] * z[P_indices[p]])
             t[i] = s
         for k in range(m):
             yk = abs(y[k])

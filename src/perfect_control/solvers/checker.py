@@ -46,14 +46,16 @@ def _load_certify():
     _certify = certify
     return certify
 
+
 #: Above this many entries a sparse block of ``A`` (density at most :data:`_SPARSE_DENSITY`) is multiplied
 #: as CSR in the per-step checks.
 _DENSE_PRODUCT_MAX = 20_000
 _SPARSE_DENSITY = 0.1
 #: Above this many variables the certificate's ``Pz`` is one BLAS/scipy product before the compiled pass
-#: (which then does the rest); below, the pass computes it too (one call instead of two).
-_PZ_OUTSIDE = 32
+#: (which then does the rest); up to it, the pass computes it from the dense ``P`` (one call instead of two).
+_PZ_OUTSIDE = 400
 _EMPTY = np.zeros(0)
+_EMPTY_2D = np.zeros((0, 0))
 
 
 class AnswerChecker:
@@ -161,6 +163,7 @@ class AnswerChecker:
         self._P_csr = (P_csr.data, P_csr.indices, P_csr.indptr)
         self._A_csr = (A_csr.data, A_csr.indices, A_csr.indptr)
         self._Pz_outside = n > _PZ_OUTSIDE
+        self._P_dense = self.P if not self._Pz_outside else _EMPTY_2D  # small: the pass's loops on it vectorise
         self._P_product = self.P if P_csr.nnz > _SPARSE_DENSITY * max(self.P.size, 1) else P_csr
         self._row_norms = np.linalg.norm(self.A, axis=1)
         self._sqrt_nz = math.sqrt(max(problem.n_variables, 1))
@@ -338,7 +341,7 @@ class AnswerChecker:
         else:
             Pz = _EMPTY
         code, estimate, violation, stationarity, value = (_certify or _load_certify())(
-            z, y, *self._P_csr, Pz, *self._A_csr, self.q, lo, hi, equalities, n_box, c
+            z, y, self._P_dense, *self._P_csr, Pz, *self._A_csr, self.q, lo, hi, equalities, n_box, c
         )
         if code == _ACCEPTED:
             return estimate, violation, stationarity, value

@@ -145,16 +145,16 @@ class _SolutionRecordedLater:
 
     @cached_property
     def record(self) -> SolveRecord:
-        return fast_record(*self.__dict__.pop("_record_values"))
+        build, args = self.__dict__.pop("_record_of")
+        return build(*args)
 
 
-def solution_recorded_later(z: np.ndarray, dual: np.ndarray | None, values: tuple) -> QPSolution:
-    """A :class:`QPSolution` of an accepted answer whose :class:`SolveRecord` is built from ``values`` (its
-    eleven fields, in order) when ``record`` is first read: the per-step path of a controller that keeps
-    only the latest record pays for it only when someone looks. The same object otherwise (equality,
-    copies and pickles read the record)."""
+def solution_recorded_later(z: np.ndarray, dual: np.ndarray | None, build, args: tuple) -> QPSolution:
+    """A :class:`QPSolution` of an accepted answer whose :class:`SolveRecord` is ``build(*args)``, built when
+    ``record`` is first read: the per-step path of a controller that keeps only the latest record pays for
+    it only when someone looks. The same object otherwise (equality, copies and pickles read the record)."""
     solution = _new(_LaterSolution)
-    solution.__dict__.update(z=z, dual=dual, _record_values=values)
+    solution.__dict__.update(z=z, dual=dual, _record_of=(build, args))
     return solution
 
 

@@ -106,6 +106,15 @@ _solution = QPSolution.fast
 _later = solution_recorded_later
 
 
+def _accepted_record(name: str, info: dict, accepted: tuple, elapsed: float):
+    """The record of an answer :meth:`~perfect_control.solvers.checker.AnswerChecker.quick_accept` accepted."""
+    estimate, violation, stationarity, objective = accepted
+    raw = {"exitflag": _OPTIMAL, "solve_time": info["solve_time"]}
+    return _record(
+        name, "optimal", True, info["iterations"], objective, violation, stationarity, elapsed, raw, estimate, ""
+    )
+
+
 def _settings_of(options: dict, name: str) -> dict:
     """:data:`DAQP_DEFAULTS` merged with ``options``, each checked by name, type and range."""
     known = set(daqp.Model().settings)
@@ -301,11 +310,7 @@ class DAQPSolver(QPSolver):
             self._lam = lam
             accepted = checker.quick_accept(z, lam, n_box=self._ms)
             if accepted is not None:
-                estimate, violation, stationarity, objective = accepted
-                return _later(z, lam, (
-                    self.name, "optimal", True, info["iterations"], objective, violation, stationarity,
-                    _clock() - t0, {"exitflag": flag, "solve_time": info["solve_time"]}, estimate, "",
-                ))  # fmt: skip
+                return _later(z, lam, _accepted_record, (self.name, info, accepted, _clock() - t0))
         return self._judge(z, fval, flag, info, t0, tried=flag == _OPTIMAL and self._identity)
 
     def _refuse_update(self, code: int) -> None:
@@ -334,12 +339,7 @@ class DAQPSolver(QPSolver):
         if flag == _OPTIMAL and not tried:
             accepted = checker.quick_accept(z, y, n_box=n_box)
             if accepted is not None:  # the per-step path
-                estimate, violation, stationarity, objective = accepted
-                record = _record(
-                    self.name, "optimal", True, info["iterations"], objective, violation, stationarity,
-                    _clock() - t0, {"exitflag": flag, "solve_time": info["solve_time"]}, estimate, "",
-                )  # fmt: skip
-                return _solution(z, y, record)
+                return _solution(z, y, _accepted_record(self.name, info, accepted, _clock() - t0))
         status = f"DAQP exit flag {flag} ({exit_text(DAQP_EXIT_FLAGS, flag)})"
         ok = flag in (_OPTIMAL, _SOFT_OPTIMAL)
         if not ok and self._beyond_infinity():  # not an infeasibility: data DAQP cannot represent
