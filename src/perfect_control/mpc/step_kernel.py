@@ -20,11 +20,11 @@ __all__ = ["theta_and_q"]
 def theta_and_q(x, history, reference, previous, q_map, q0, theta, q):  # pragma: no cover - compiled
     """``theta = [x; history; reference; previous]`` and ``q = q0 + q_map theta`` written into ``theta`` and
     ``q``; returns ``(theta . theta, q . q)``."""
-    k = 0
-    for part in (x, history, reference, previous):
-        for j in range(part.size):
-            theta[k] = part[j]
-            k += 1
+    n, h, r = x.size, history.size, reference.size
+    theta[:n] = x
+    theta[n : n + h] = history
+    theta[n + h : n + h + r] = reference
+    theta[n + h + r :] = previous
     ss = 0.0
     for j in range(theta.size):
         ss += theta[j] * theta[j]
