@@ -332,7 +332,7 @@ class MPC:
         self._u_last = np.zeros(plant.nu)
         self._zero_ref = np.zeros((N, plant.ny))
         self._zero_ref.setflags(write=False)
-        self._fast_theta = FastTheta(plant, N, self._zero_ref, self.qp.theta_slices[2])
+        self._fast_theta = FastTheta(plant, N, self._zero_ref, self.qp.theta_slices)
         plain = self.violation_qp is None and self.u_ref is None and self._targets is None
         self._lean = LinearTermStep.of(self._fast_theta, self.qp.parametric, self.solver) if plain else None
 

@@ -35,8 +35,8 @@ from .step_data import FastTheta
 __all__ = ["COMPILED_MAX", "LinearTermStep"]
 
 #: Up to this many entries of ``Q_theta`` the short step stacks ``theta`` and ``q`` in one compiled pass;
-#: above, numpy's BLAS product is faster than the pass's plain loop.
-COMPILED_MAX = 20_000
+#: above, numpy's BLAS products (one per non-zero block of columns used) are faster.
+COMPILED_MAX = 200_000
 
 _isfinite = math.isfinite
 _sqrt = math.sqrt
@@ -50,13 +50,18 @@ class LinearTermStep:
     Built by :meth:`of` when the parametric QP's ``l`` and ``u`` never change.
     """
 
-    __slots__ = ("_theta", "_q_map", "_q0", "_width", "_solver", "_kernel")
+    __slots__ = ("_theta", "_q_map", "_q0", "_width", "_solver", "_kernel", "_blocks", "_use_prev")
 
     def __init__(self, fast_theta: FastTheta, parametric: ParametricQP, solver: QPSolver) -> None:
         self._theta = fast_theta
         self._q_map = np.ascontiguousarray(parametric.q_map)
         self._q0 = np.array(parametric.problem.q, dtype=np.float64)
         self._width = self._q_map.shape[1]
+        _, sh, sr, sp = fast_theta.slices
+        # the blocks of Q_theta by the parts of theta: [x; history] always, the reference when one is given,
+        # u(k-1) only when its block is not zero (it is with R_delta = 0)
+        self._blocks = tuple(np.ascontiguousarray(self._q_map[:, s]) for s in (slice(0, sh.stop), sr, sp))
+        self._use_prev = bool(np.any(self._blocks[2]))
         self._solver = solver  # (its method looked up per call: a restored copy's first solve says so)
         self._kernel = None
         if self._q_map.size <= COMPILED_MAX:
@@ -76,15 +81,21 @@ class LinearTermStep:
         if parts is None:
             return None
         x, history, ref, prev, r = parts
+        use_ref = r is not self._theta.zero_preview  # (a zero reference's columns add nothing)
         if self._kernel is not None:
             theta, q = _empty(self._width), _empty(self._q0.size)
-            ss, qq = self._kernel(x, history, ref, prev, self._q_map, self._q0, theta, q)
+            ss, qq = self._kernel(x, history, ref, prev, self._q_map, self._q0, theta, q, use_ref, self._use_prev)
             q_norm = _sqrt(qq)
         else:
             theta = _concatenate((x, history, ref, prev))
             ss = theta.dot(theta)
-            q = self._q_map.dot(theta)
+            state, reference, previous = self._blocks
+            q = state.dot(theta[: state.shape[1]])
             q += self._q0
+            if use_ref:
+                q += reference.dot(ref)
+            if self._use_prev:
+                q += previous.dot(prev)
             q_norm = None
         if not _isfinite(ss):  # NaN/inf (or entries beyond 1e154): the full checks name it
             return None

@@ -35,13 +35,20 @@ class FastTheta:
     preview (N, ny); finite entries (``theta . theta`` finite).
     """
 
-    __slots__ = ("n", "nu", "ny", "d", "N", "_r0", "_zero_ref", "_ref_slice")
+    __slots__ = ("n", "nu", "ny", "d", "N", "_r0", "_zero_ref", "_ref_slice", "slices")
 
-    def __init__(self, plant: Plant, horizon: int, zero_ref: np.ndarray, ref_slice: slice) -> None:
+    def __init__(self, plant: Plant, horizon: int, zero_ref: np.ndarray, slices: tuple) -> None:
         self.n, self.nu, self.ny, self.d, self.N = plant.n, plant.nu, plant.ny, plant.delay, horizon
         self._r0 = np.zeros(horizon * plant.ny)
         self._zero_ref = zero_ref
-        self._ref_slice = ref_slice
+        #: The slices of ``x``, ``vec(u_past)``, ``vec(Y_ref)`` and ``u(k-1)`` in ``theta`` (the QP's own).
+        self.slices = slices
+        self._ref_slice = slices[2]
+
+    @property
+    def zero_preview(self) -> np.ndarray:
+        """The (N, ny) zero preview :meth:`parts` returns for ``y_ref = None`` (this very array)."""
+        return self._zero_ref
 
     def parts(self, x, u_past, y_ref, u_last: np.ndarray):
         """``(x, vec(u_past), vec(Y_ref), u(k-1), preview)`` of exact-shape arguments, or ``None`` when an

@@ -17,9 +17,10 @@ __all__ = ["theta_and_q"]
 
 
 @njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
-def theta_and_q(x, history, reference, previous, q_map, q0, theta, q):  # pragma: no cover - compiled
+def theta_and_q(x, history, reference, previous, q_map, q0, theta, q, use_ref, use_prev):  # pragma: no cover
     """``theta = [x; history; reference; previous]`` and ``q = q0 + q_map theta`` written into ``theta`` and
-    ``q``; returns ``(theta . theta, q . q)``."""
+    ``q``; returns ``(theta . theta, q . q)``. The columns of the reference (``use_ref`` false: a zero
+    reference) and of the previous input (``use_prev`` false: their block of ``q_map`` is zero) are skipped."""
     n, h, r = x.size, history.size, reference.size
     theta[:n] = x
     theta[n : n + h] = history
@@ -29,10 +30,17 @@ def theta_and_q(x, history, reference, previous, q_map, q0, theta, q):  # pragma
     for j in range(theta.size):
         ss += theta[j] * theta[j]
     qq = 0.0
+    a, b = n + h, n + h + r
     for i in range(q0.size):
         s = q0[i]
-        for j in range(theta.size):
+        for j in range(a):
             s += q_map[i, j] * theta[j]
+        if use_ref:
+            for j in range(a, b):
+                s += q_map[i, j] * theta[j]
+        if use_prev:
+            for j in range(b, theta.size):
+                s += q_map[i, j] * theta[j]
         q[i] = s
         qq += s * s
     return ss, qq
