@@ -28,6 +28,7 @@ import numpy as np
 from .._validation import as_positive_int, as_real_array, as_vector
 from ..errors import DimensionError, InvalidTypeError, NonFiniteError, PerfectControlError
 from ._batch_loops import batch_loop, predicted_state_gain, predicted_state_loop
+from ._blas import single_threaded_blas
 from ._budget import require_memory, trajectory_bytes
 from ._step_inputs import is_exact_finite
 from .plant import Plant, as_plant
@@ -51,21 +52,21 @@ class Controller(Protocol):
     def control(self, x: np.ndarray, u_past: np.ndarray, y_ref: np.ndarray | None) -> np.ndarray: ...
 
 
-def _reference_function(y_ref, plant: Plant, steps: int) -> Callable[[int], np.ndarray]:
+def _reference_source(y_ref, plant: Plant, steps: int):
+    """``y_ref`` checked, as ``(constant, rows, fn)``, one of them set: a constant vector (``None``: zero), an
+    array (T, ny) with row k at time k (later times hold its last row), or a callable ``k -> y_ref(k)``."""
     ny = plant.ny
     if y_ref is None:
-        zero = np.zeros(ny)
-        return lambda k: zero
+        return np.zeros(ny), None, None
     if callable(y_ref):
 
         def from_callable(k: int) -> np.ndarray:
             return as_vector(y_ref(k), f"y_ref({k})", ny)
 
-        return from_callable
+        return None, None, from_callable
     arr = as_real_array(y_ref, "y_ref")
     if arr.ndim == 1 or (arr.ndim == 2 and arr.shape == (ny, 1)):
-        const = as_vector(arr, "y_ref", ny)
-        return lambda k: const
+        return as_vector(arr, "y_ref", ny), None, None
     if arr.ndim != 2 or arr.shape[1] != ny or arr.shape[0] < steps + 1:
         raise DimensionError(
             f"y_ref over time must have shape (T, ny) = (T >= steps + 1 = {steps + 1}, {ny}), "
@@ -73,8 +74,28 @@ def _reference_function(y_ref, plant: Plant, steps: int) -> Callable[[int], np.n
         )
     if not np.isfinite(arr).all():
         raise NonFiniteError("y_ref must be finite; it holds NaN or inf.")
-    last = arr.shape[0] - 1
-    return lambda k: arr[min(k, last)]
+    return None, arr, None
+
+
+def _reference_function(y_ref, plant: Plant, steps: int) -> Callable[[int], np.ndarray]:
+    const, arr, fn = _reference_source(y_ref, plant, steps)
+    if const is not None:
+        return lambda k: const
+    if arr is not None:
+        last = arr.shape[0] - 1
+        return lambda k: arr[min(k, last)]
+    return fn
+
+
+def _reference_rows(y_ref, plant: Plant, steps: int, start: int, stop: int) -> np.ndarray:
+    """``y_ref(start), ..., y_ref(stop - 1)`` as rows (a callable evaluated once per time), or the one row of a
+    constant reference."""
+    const, arr, fn = _reference_source(y_ref, plant, steps)
+    if const is not None:
+        return const[None, :]
+    if arr is not None:
+        return arr[np.minimum(np.arange(start, stop), arr.shape[0] - 1)]
+    return np.array([fn(k) for k in range(start, stop)]).reshape(stop - start, plant.ny)
 
 
 def _disturbance_function(disturbance, plant: Plant, steps: int) -> Callable[[int], np.ndarray | None]:
@@ -464,19 +485,22 @@ def simulate_batch(plant: Plant, law: Any, x0s, steps: int, y_ref=None, u_histor
         if not np.isfinite(H).all():
             raise NonFiniteError("u_history must be finite; it holds NaN or inf.")
         hist = np.array(H)
-    reference = _reference_function(y_ref, plant, steps)
-    refs = np.array([reference(k) for k in range(steps + 1)])
-    K = predicted_state_gain(plant, G)
-    xs, inputs = batch_loop(plant, G, X0, hist, reference, steps) if K is None else (None, None)
-    if K is not None:
-        xs, inputs, last = predicted_state_loop(plant, K, G, X0, hist, reference, steps)
-        # NaN and inf propagate to the last state computed (every input and state feeds it): if it is
-        # finite, so is everything; else the loop in the law's own order says where and in which run.
-        if not np.isfinite(last).all():
-            xs, inputs = batch_loop(plant, G, X0, hist, reference, steps)
-    us = inputs[:, d - 1 :]  # u(0), ..., u(steps-1): a view of the input buffer
-    _refuse_overflow(xs, us)
-    ys = (xs.reshape(-1, n) @ np.ascontiguousarray(plant.C.T)).reshape(xs.shape[0], steps + 1, ny)  # one product
+    rows = _reference_rows(y_ref, plant, steps, 0, steps + d)  # y_ref(0), ..., y_ref(steps + d - 1)
+    refs = np.array(np.broadcast_to(rows[: steps + 1], (steps + 1, ny)))
+    ahead = rows[d:] if len(rows) > 1 else rows  # row k: y_ref(k+d)
+    # Products of batch rows by tens of columns, once a step: threads would wait for each other (see core._blas)
+    with single_threaded_blas(batch):
+        K = predicted_state_gain(plant, G)
+        if K is not None:
+            xs, us, ys, finite = predicted_state_loop(plant, K, G[:, width - ny :], X0, hist, ahead, steps)
+            if finite:
+                return BatchTrajectory(x=xs, u=us, y=ys, y_ref=refs, u_history=hist, delay=d, dt=plant.dt)
+        # a gain on [x(k); vec(u_past)] of its own, or a run that overflowed: the loop in the law's own order
+        # says where and in which run
+        xs, inputs = batch_loop(plant, G, X0, hist, ahead, steps)
+        us = inputs[:, d - 1 :]  # u(0), ..., u(steps-1): a view of the input buffer
+        _refuse_overflow(xs, us)
+        ys = (xs.reshape(-1, n) @ np.ascontiguousarray(plant.C.T)).reshape(xs.shape[0], steps + 1, ny)  # one product
     return BatchTrajectory(x=xs, u=us, y=ys, y_ref=refs, u_history=hist, delay=d, dt=plant.dt)
 
 
