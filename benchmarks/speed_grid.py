@@ -348,7 +348,14 @@ def construction_probe(quick: bool) -> dict:
         out["cells"].append(row)
     plant = plants["random (20, 30, 25), d = 4"]
     law = pc.PerfectControl(plant)
-    batch, steps = (16, 5) if quick else (256, 40)
+    sizes = [(16, 5)] if quick else [(256, 40), (1000, 200)]
+    out["batch"] = [batch_against_loop(pc, plant, law, batch, steps, 3 if quick else 5) for batch, steps in sizes]
+    return out
+
+
+def batch_against_loop(pc, plant, law, batch: int, steps: int, rounds: int) -> dict:
+    """Best of ``rounds`` of ``simulate_batch`` over ``batch`` seeded initial states, then of a loop of
+    ``simulate`` over the same runs (at most 3 rounds of a loop over more than 1e5 plant-steps: 2-3 s each)."""
     X0 = np.random.default_rng(2).standard_normal((batch, plant.n))
     y_ref = np.random.default_rng(3).standard_normal(plant.ny)
     best = {}
@@ -357,16 +364,15 @@ def construction_probe(quick: bool) -> dict:
         ("loop", lambda: [pc.simulate(plant, law, x0, steps, y_ref=y_ref) for x0 in X0]),
     ):
         ts = []
-        for _ in range(3 if quick else 5):
+        for _ in range(min(rounds, 3) if name == "loop" and batch * steps > 10**5 else rounds):
             t0 = time.perf_counter()
             fn()
             ts.append(time.perf_counter() - t0)
         best[name] = min(ts)
     u_b = pc.simulate_batch(plant, law, X0, steps, y_ref=y_ref).u
     u_l = np.stack([pc.simulate(plant, law, x0, steps, y_ref=y_ref).u for x0 in X0])
-    out["batch"] = {"batch": batch, "steps": steps, "batch s": best["batch"], "loop s": best["loop"],
-                    "max du": float(np.max(np.abs(u_b - u_l)))}  # fmt: skip
-    return out
+    return {"batch": batch, "steps": steps, "batch s": best["batch"], "loop s": best["loop"],
+            "max du": float(np.max(np.abs(u_b - u_l)))}  # fmt: skip
 
 
 def construction_in_subprocesses(quick: bool, log) -> list[dict]:
@@ -540,9 +546,8 @@ def report_lines(cells: list[CellResult], probes: list[dict], info: dict[str, st
     lines += _table(("OPENBLAS_NUM_THREADS", "plant", "N", "MPC build", "raw build (numpy condensing + DAQP setup)",
                      "build ratio", "MPC first call", "raw first call"), rows)  # fmt: skip
     lines += ["### `simulate_batch` against a loop of `simulate` (law, random (20, 30, 25), d = 4; target ≥ 50x)", ""]
-    rows = [(p["threads"], f"{p['batch']['batch']} x {p['batch']['steps']}", _t(p["batch"]["batch s"]),
-             _t(p["batch"]["loop s"]), _x(p["batch"]["loop s"] / p["batch"]["batch s"]), f"{p['batch']['max du']:.0e}")
-            for p in probes]  # fmt: skip
+    rows = [(p["threads"], f"{b['batch']} x {b['steps']}", _t(b["batch s"]), _t(b["loop s"]),
+             _x(b["loop s"] / b["batch s"]), f"{b['max du']:.0e}") for p in probes for b in p["batch"]]  # fmt: skip
     lines += _table(("OPENBLAS_NUM_THREADS", "runs x steps", "simulate_batch", "loop of simulate", "loop / batch",
                      "max \\|Δu\\|"), rows)  # fmt: skip
     lines += ["Tolerances (max |Δu| relative to max(1, max |u_ref|)):", ""]

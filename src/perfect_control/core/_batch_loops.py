@@ -154,20 +154,21 @@ def predicted_state_loop(plant: Plant, K, Gr, X0, hist, ref_rows, steps: int):
         M = np.empty((n + 1, yi + plant.ny))
         M[:n] = np.hstack([Acl.T, np.zeros((n, 1)), K.T, (C @ Acl).T])
         M[n] = bottom[0]
-        W = np.empty((batch, steps + d, M.shape[1]))
-        W[:, :d, o] = 1.0
-        W[:, 0, ui:yi] = 0.0  # u(-d): never used
-        W[:, 1:d, ui:yi] = hist[:, ::-1]  # u(1-d), ..., u(-1)
-        W[:, 0, :o] = X0
+        W = np.empty((steps + d, batch, M.shape[1]))  # time-major: one contiguous (batch, width) block a step
+        W[:d, :, o] = 1.0
+        W[0, :, ui:yi] = 0.0  # u(-d): never used
+        W[1:d, :, ui:yi] = hist[:, ::-1].transpose(1, 0, 2)  # u(1-d), ..., u(-1)
+        W[0, :, :o] = X0
         A_T, B_T, C_T = A.T, B.T, np.ascontiguousarray(C.T)
         for j in range(d - 1):
-            W[:, j + 1, :o] = W[:, j, :o] @ A_T + W[:, j + 1, ui:yi] @ B_T
+            W[j + 1, :, :o] = W[j, :, :o] @ A_T + W[j + 1, :, ui:yi] @ B_T
         for j in range(d):
-            W[:, j, yi:] = W[:, j, :o] @ C_T
+            W[j, :, yi:] = W[j, :, :o] @ C_T
         varying = len(bottom) > 1
         for k in range(steps):
             if varying:
                 M[n] = bottom[k]
-            np.matmul(W[:, k + d - 1, : o + 1], M, out=W[:, k + d])
+            np.matmul(W[k + d - 1, :, : o + 1], M, out=W[k + d])
         finite = bool(np.isfinite(W.sum()))
-    return W[:, : steps + 1, :o], W[:, d:, ui:yi], W[:, : steps + 1, yi:], finite
+    runs = W.transpose(1, 0, 2)  # (batch, steps + d, width): run-major views of the time-major blocks
+    return runs[:, : steps + 1, :o], runs[:, d:, ui:yi], runs[:, : steps + 1, yi:], finite

@@ -437,15 +437,31 @@ def simulate_batch(plant: Plant, law: Any, x0s, steps: int, y_ref=None, u_histor
     """Closed loop of a *linear* law from many initial states at once, vectorised over the batch.
 
     The law must be a static feedback ``u(k) = G [x(k); vec(u_past); y_ref(k+d)]`` exposing
-    ``gain`` (as :class:`~perfect_control.PerfectControl` does). Each step is one matrix
-    product over the whole batch instead of one Python call per run; the result equals
-    looping :func:`simulate` run by run.
+    ``gain`` (as :class:`~perfect_control.PerfectControl` does). Each step is matrix
+    products over the whole batch instead of one Python call per run; the result equals
+    looping :func:`simulate` run by run (up to rounding).
+
+    A gain that acts on the plant's prediction ``x(k+d-1)`` (the perfect control law's
+    does) takes one product a step, which gives the step's input, the next predicted
+    state and its output at once
+    (:func:`~perfect_control.core._batch_loops.predicted_state_loop`); any other gain
+    runs in the law's own order, four products a step. BLAS runs on one thread for the
+    loop (products of batch rows by tens of columns, where threads only wait for each
+    other).
 
     Parameters
     ----------
     x0s: (batch, n) initial states.
-    y_ref: as in :func:`simulate`, shared by all runs (callables are evaluated once per step).
+    y_ref: as in :func:`simulate`, shared by all runs (a callable is evaluated once for
+        each time ``0, ..., steps + d - 1``).
     u_history: ``None``, one history (d-1, nu) for all runs, or (batch, d-1, nu).
+
+    Returns
+    -------
+    BatchTrajectory
+        ``x``, ``u`` and ``y`` are views of one time-major buffer (each step's block of
+        the batch is contiguous): index them as the class says; ``np.ascontiguousarray``
+        gives a run-major copy.
 
     Raises
     ------
