@@ -169,6 +169,23 @@ def test_the_perfect_control_law_takes_the_one_product_loop(monkeypatch):
         assert np.isfinite(bt.x).all()
 
 
+def test_a_prediction_of_low_rank_takes_the_one_product_loop_and_equals_the_rollout(monkeypatch):
+    """``A`` singular and ``B`` inside ``A``'s range: ``M = [A, B]`` has rank 2 of 4 (its ``M M^T`` is singular,
+    so ``K`` comes from least squares), and the loop on the predicted state still equals the rollout."""
+    monkeypatch.setattr(simulate_module, "batch_loop", None)  # the loop in the law's order is not called
+    rng = np.random.default_rng(5)
+    Q = np.linalg.qr(rng.standard_normal((4, 4)))[0]
+    A = Q @ np.diag([0.9, -0.6, 1e-9, 0.0]) @ Q.T
+    plant = Plant(A, Q[:, :2] @ rng.standard_normal((2, 2)), rng.standard_normal((2, 4)), 2)
+    assert np.linalg.matrix_rank(np.hstack([plant.A, plant.B]), tol=1e-6) == 2
+    X0, hist, y_ref = rng.standard_normal((4, 4)), rng.standard_normal((4, 1, 2)), rng.standard_normal(2)
+    bt = simulate_batch(plant, PerfectControl(plant), X0, 30, y_ref=y_ref, u_history=hist)
+    by_hand = _perfect_control_by_hand(plant, rcond=1e-10)
+    runs = [_rollout(plant, by_hand, X0[i], hist[i], y_ref, 30) for i in range(4)]
+    for j, name in enumerate(("x", "u", "y")):
+        _assert_close(getattr(bt, name), np.stack([r[j] for r in runs]))
+
+
 def _diverging(d: int, b: float = 1.0) -> Plant:
     # x2 is out of reach of the input: the law cancels x1 and x2 grows tenfold per step whatever d is
     return Plant(np.diag([10.0, 10.0]), [[b], [0.0]], [[1.0, 0.0]], d)

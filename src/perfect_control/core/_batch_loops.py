@@ -76,9 +76,10 @@ def predicted_state_gain(plant: Plant, G: np.ndarray) -> np.ndarray | None:
     control law has this form, ``K = -X C A`` (eq. 21: ``f(k) = C A
     x(k+d-1)``); so has any law that acts on the plant's own prediction.
     ``K`` solves ``K M = [G_x, G_u]`` in the least-squares sense (the normal
-    equations ``K (M M^T) = [G_x, G_u] M^T``, an ``n x n`` solve, else
-    ``lstsq`` of ``M``) and is accepted when the residual is at rounding
-    level (:data:`_FACTOR_ROUNDINGS`), whichever way it was computed.
+    equations ``K (M M^T) = [G_x, G_u] M^T``, an ``n x n`` solve, when ``M``
+    is well conditioned (:data:`_NORMAL_EQUATIONS_CONDITION`), else ``lstsq``
+    of ``M``) and is accepted when the residual is at rounding level
+    (:data:`_FACTOR_ROUNDINGS`), whichever way it was computed.
     """
     d, n, nu = plant.delay, plant.n, plant.nu
     if d == 1:
@@ -98,10 +99,20 @@ def predicted_state_gain(plant: Plant, G: np.ndarray) -> np.ndarray | None:
     return None
 
 
+#: The normal equations are solved only when ``M M^T`` is this well conditioned (``cond(M) <= 1e4``): for a
+#: nearly rank-deficient ``M`` their ``K`` can carry a large part along ``M``'s near-null directions, which the
+#: residual does not see and rounding outside ``range(M)`` would bring into the inputs; ``lstsq`` then decides.
+_NORMAL_EQUATIONS_CONDITION = 1e-8
+
+
 def _normal_equations(M: np.ndarray, target: np.ndarray) -> np.ndarray | None:
+    MMt = M @ M.T
+    eig = np.linalg.eigvalsh(MMt)  # ascending
+    if not eig[0] > _NORMAL_EQUATIONS_CONDITION * eig[-1]:  # NaN fails too
+        return None
     try:
-        return np.linalg.solve(M @ M.T, M @ target.T).T
-    except np.linalg.LinAlgError:  # M M^T singular: least squares decides
+        return np.linalg.solve(MMt, M @ target.T).T
+    except np.linalg.LinAlgError:  # pragma: no cover - singular after all: least squares decides
         return None
 
 
