@@ -83,7 +83,8 @@ class LinearTermStep:
         x, history, ref, prev, r = parts
         use_ref = r is not self._theta.zero_preview  # (a zero reference's columns add nothing)
         if self._kernel is not None:
-            theta, q = _empty(self._width), _empty(self._q0.size)
+            buffer = _empty(self._width + self._q0.size)  # one allocation: theta, then q (views)
+            theta, q = buffer[: self._width], buffer[self._width :]
             ss, qq = self._kernel(x, history, ref, prev, self._q_map, self._q0, theta, q, use_ref, self._use_prev)
             q_norm = _sqrt(qq)
         else:

@@ -61,8 +61,9 @@ NEEDS_COMPLEMENTARITY = 2
 
 @njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
 def certify(  # pragma: no cover - compiled
-    z, y, P_dense, P_data, P_indices, P_indptr, Pz, A_data, A_indices, A_indptr, q, lo, hi, equalities, n_box, constants
-):
+    z, y, P_dense, P_data, P_indices, P_indptr, Pz, A_data, A_indices, A_indptr, q, lo, hi, equalities, n_box,
+    constants, mu, q_norm,
+):  # fmt: skip
     """``(code, estimate, violation, stationarity, objective)`` of the answer ``(z, y)`` (see the module).
 
     ``P`` (the full symmetric matrix) dense in ``P_dense`` when the caller keeps it so (small problems: its
@@ -70,14 +71,14 @@ def certify(  # pragma: no cover - compiled
     the product ``P z`` when the caller computed it (after any move onto the box: then ``n_box = 0``), else
     empty;
     ``lo``/``hi`` the clipped bounds (``l`` for both when ``equalities``);
-    ``constants = [c_v, gamma, ||P||, ||A'||, sqrt(n), dual_tolerance, mu, ||q||]``.
+    ``constants = [c_v, gamma, ||P||, ||A'||, sqrt(n), dual_tolerance]``; ``mu`` the curvature of ``P``
+    (on the equality rows' kernel), ``q_norm = ||q||_2``.
     ``z`` is moved onto the box of its first ``n_box`` variables in place.
     """
     n = z.size
     m = y.size
-    c_v, gamma, P_norm, At_norm, sqrt_n, dtol, mu, q_norm = (
-        constants[0], constants[1], constants[2], constants[3], constants[4], constants[5], constants[6],
-        constants[7],
+    c_v, gamma, P_norm, At_norm, sqrt_n, dtol = (
+        constants[0], constants[1], constants[2], constants[3], constants[4], constants[5],
     )  # fmt: skip
     for i in range(n_box):
         if z[i] > hi[i]:

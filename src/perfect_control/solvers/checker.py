@@ -172,11 +172,10 @@ class AnswerChecker:
         self._P_lambda_max: float | None = None
         self._q_norm = math.sqrt(self.q.dot(self.q))
         self._violation_factor = violation_floor(1.0, self._rounding, self._A_norm)
-        # [c_v, gamma, ||P||, ||A'||, sqrt(nz), dual_tolerance, mu, ||q||] of the certificate (the last two per call)
+        # [c_v, gamma, ||P||, ||A'||, sqrt(nz), dual_tolerance] of the certificate (mu and ||q|| are per call)
         self._constants = np.array(
-            [self._violation_factor, self._rounding, self._P_norm, self._At_norm, self._sqrt_nz, self.dual_tolerance,
-             0.0, 0.0]
-        )  # fmt: skip
+            [self._violation_factor, self._rounding, self._P_norm, self._At_norm, self._sqrt_nz, self.dual_tolerance]
+        )
         self._mu: float | None = None  # curvature, computed at the first check that needs it
         self._singular: tuple[float, np.ndarray | None] | None = None  # (mu_plus, kernel), when mu = 0
         self._set_rows(np.zeros(0, dtype=int), np.arange(self.l.size))  # the rows mu was computed for
@@ -328,9 +327,6 @@ class AnswerChecker:
         mu = self._mu if (self._mu is not None and not self._bounds_changed) else self.curvature()
         equalities = self.l is self.u  # every row an equality (one array, as the one-step plans pass)
         lo, hi = (self.l, self.l) if equalities else (self.l_clipped, self.u_clipped)
-        c = self._constants
-        c[6] = mu
-        c[7] = self._q_norm
         if self._Pz_outside:  # large: the product by BLAS / scipy, after the move onto the box
             if n_box:
                 zb = z[:n_box]
@@ -341,8 +337,9 @@ class AnswerChecker:
         else:
             Pz = _EMPTY
         code, estimate, violation, stationarity, value = (_certify or _load_certify())(
-            z, y, self._P_dense, *self._P_csr, Pz, *self._A_csr, self.q, lo, hi, equalities, n_box, c
-        )
+            z, y, self._P_dense, *self._P_csr, Pz, *self._A_csr, self.q, lo, hi, equalities, n_box, self._constants,
+            mu, self._q_norm,
+        )  # fmt: skip
         if code == _ACCEPTED:
             return estimate, violation, stationarity, value
         if code == _NEEDS_COMPLEMENTARITY:  # the gap bound was too loose: the term itself
