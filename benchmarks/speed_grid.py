@@ -331,6 +331,12 @@ def construction_probe(quick: bool) -> dict:
     if quick:
         cells = cells[:1]
     out = {"threads": os.environ.get("OPENBLAS_NUM_THREADS", "unset"), "cells": []}
+    # once per process: numba's import and the compiled per-step kernels loaded from their cache (compiled on
+    # the first run on a machine), paid by the first controller; measured apart so the cells below do not
+    c, _ = pc.paper_example("C")
+    t0 = time.perf_counter()
+    MPC(c, 2, u_min=-0.05, u_max=0.05).control(np.ones(c.n), np.zeros((c.delay - 1, c.nu)))
+    out["first controller"] = time.perf_counter() - t0
     for label, N in cells:
         plant = plants[label]
         x, up = np.ones(plant.n), np.zeros((plant.delay - 1, plant.nu))
@@ -545,6 +551,10 @@ def report_lines(cells: list[CellResult], probes: list[dict], info: dict[str, st
             rows.append((p["threads"], c["plant"], c["N"], *build, _t(c["package first"]), _t(c["raw first"])))
     lines += _table(("OPENBLAS_NUM_THREADS", "plant", "N", "MPC build", "raw build (numpy condensing + DAQP setup)",
                      "build ratio", "MPC first call", "raw first call"), rows)  # fmt: skip
+    once = ", ".join(f"{_t(p['first controller'])} (OPENBLAS_NUM_THREADS {p['threads']})" for p in probes)
+    lines += [f"Once per process, before these rows: numba's import and the compiled per-step kernels loaded from "
+              f"their on-disk cache, paid by the first controller built and called: {once}. (On a machine's first "
+              "run the kernels are compiled instead, a few seconds, once.)", ""]  # fmt: skip
     lines += ["### `simulate_batch` against a loop of `simulate` (law, random (20, 30, 25), d = 4; target ≥ 50x)", ""]
     rows = [(p["threads"], f"{b['batch']} x {b['steps']}", _t(b["batch s"]), _t(b["loop s"]),
              _x(b["loop s"] / b["batch s"]), f"{b['max du']:.0e}") for p in probes for b in p["batch"]]  # fmt: skip
