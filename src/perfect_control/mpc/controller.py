@@ -502,7 +502,7 @@ class MPC:
     def last_plan(self) -> MPCPlan | None:
         """The plan of the last successful :meth:`plan` or :meth:`control` (``None`` before the first)."""
         if self._pending is not None:  # a step of the short path: its plan built now, once
-            sol, theta, r, prev = self._pending
+            sol, theta, r, prev = self._lean.plan_data(*self._pending)
             self._pending = None
             self._last_record = sol.record
             self._last_plan = self._plan_of(sol, theta, r, prev)

@@ -45,7 +45,8 @@ _empty = np.empty
 
 
 class LinearTermStep:
-    """``(solution, theta, y_ref preview, u(k-1))`` of one step whose QP changes only in ``q``, or ``None``.
+    """``(solution, theta, preview or None)`` of one step whose QP changes only in ``q``, or ``None``
+    (:meth:`plan_data` gives the plan's data from it).
 
     Built by :meth:`of` when the parametric QP's ``l`` and ``u`` never change.
     """
@@ -100,5 +101,9 @@ class LinearTermStep:
             q_norm = None
         if not _isfinite(ss):  # NaN/inf (or entries beyond 1e154): the full checks name it
             return None
-        solution = self._solver.solve_linear_term(q, q_norm)
-        return solution, theta, (self._theta.preview(theta) if r is None else r), theta[-prev.size :]
+        return self._solver.solve_linear_term(q, q_norm), theta, r
+
+    def plan_data(self, solution, theta: np.ndarray, r) -> tuple:
+        """``(solution, theta, y_ref preview, u(k-1))`` of a step's result, the views taken now (of the step's
+        own ``theta``)."""
+        return solution, theta, (self._theta.preview(theta) if r is None else r), theta[-self._theta.nu :]
