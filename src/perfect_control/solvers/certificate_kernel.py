@@ -48,7 +48,7 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["ACCEPTED", "NEEDS_COMPLEMENTARITY", "REFUSED", "certify"]
+__all__ = ["ACCEPTED", "NEEDS_COMPLEMENTARITY", "REFUSED", "certify", "certify_packed", "pack"]
 
 #: The answer is accepted; the figures are the record's.
 ACCEPTED = 0
@@ -228,3 +228,43 @@ def certify(  # pragma: no cover - compiled
             code = NEEDS_COMPLEMENTARITY
     violation = worst if worst > 0.0 else 0.0
     return code, estimate, violation, r_inf, objective
+
+
+def pack(P_dense: np.ndarray, P_csr, A_csr, constants: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(floats, ints)``: the fixed operands of :func:`certify` in two buffers, for :func:`certify_packed`
+    (a call's cost grows with its number of arguments: two buffers instead of ten arrays)."""
+    n = P_csr.shape[0]
+    m = A_csr.shape[0]
+    dense = 1 if P_dense.shape[0] == n and n > 0 else 0
+    header = np.array([n, m, P_csr.nnz, A_csr.nnz, dense], dtype=np.int64)
+    ints = np.concatenate([header, P_csr.indices, P_csr.indptr, A_csr.indices, A_csr.indptr]).astype(np.int64)
+    floats = np.concatenate([constants, P_dense.ravel() if dense else np.zeros(0), P_csr.data, A_csr.data])
+    return np.ascontiguousarray(floats, dtype=np.float64), ints
+
+
+@njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
+def certify_packed(z, y, Pz, q, lo, hi, equalities, n_box, mu, q_norm, floats, ints):  # pragma: no cover
+    """:func:`certify` on the operands :func:`pack` laid out in ``floats`` and ``ints``."""
+    n, m, nnz_P, nnz_A, dense = ints[0], ints[1], ints[2], ints[3], ints[4]
+    i = 5
+    P_indices = ints[i : i + nnz_P]
+    i += nnz_P
+    P_indptr = ints[i : i + n + 1]
+    i += n + 1
+    A_indices = ints[i : i + nnz_A]
+    i += nnz_A
+    A_indptr = ints[i : i + m + 1]
+    constants = floats[:6]
+    f = 6
+    if dense:
+        P_dense = floats[f : f + n * n].reshape((n, n))
+        f += n * n
+    else:
+        P_dense = floats[f:f].reshape((0, 0))
+    P_data = floats[f : f + nnz_P]
+    f += nnz_P
+    A_data = floats[f : f + nnz_A]
+    return certify(
+        z, y, P_dense, P_data, P_indices, P_indptr, Pz, A_data, A_indices, A_indptr, q, lo, hi, equalities, n_box,
+        constants, mu, q_norm,
+    )  # fmt: skip

@@ -36,15 +36,14 @@ from .kkt import KKTPoint, refine_on_active_set
 __all__ = ["Assessment", "AnswerChecker"]
 
 _ACCEPTED, _NEEDS_COMPLEMENTARITY = 0, 2  # the codes of solvers.certificate_kernel (checked by the tests)
-_certify = None  # solvers.certificate_kernel.certify, imported at the first check (numba's import is slow)
+_certify = _pack = None  # solvers.certificate_kernel's, imported at the first check (numba's import is slow)
 
 
-def _load_certify():
-    global _certify
-    from .certificate_kernel import certify
+def _load_kernel():
+    global _certify, _pack
+    from .certificate_kernel import certify_packed, pack
 
-    _certify = certify
-    return certify
+    _certify, _pack = certify_packed, pack
 
 
 #: Above this many entries a sparse block of ``A`` (density at most :data:`_SPARSE_DENSITY`) is multiplied
@@ -158,10 +157,9 @@ class AnswerChecker:
         m, n = self.A.shape
         # the per-step certificate's operands (solvers.certificate_kernel): P and A in CSR form; above
         # _PZ_OUTSIDE variables the product Pz is taken by BLAS (dense) or scipy (sparse) before the pass
-        P_csr = sp.csr_matrix(self.P)
-        A_csr = sp.csr_matrix(self.A)
-        self._P_csr = (P_csr.data, P_csr.indices, P_csr.indptr)
-        self._A_csr = (A_csr.data, A_csr.indices, A_csr.indptr)
+        self._P_csr = P_csr = sp.csr_matrix(self.P)
+        self._A_csr = sp.csr_matrix(self.A)
+        self._packed: tuple | None = None  # (floats, ints) of the compiled pass, laid out at the first check
         self._Pz_outside = n > _PZ_OUTSIDE
         self._P_dense = self.P if not self._Pz_outside else _EMPTY_2D  # small: the pass's loops on it vectorise
         self._P_product = self.P if P_csr.nnz > _SPARSE_DENSITY * max(self.P.size, 1) else P_csr
@@ -336,10 +334,13 @@ class AnswerChecker:
             n_box = 0
         else:
             Pz = _EMPTY
-        code, estimate, violation, stationarity, value = (_certify or _load_certify())(
-            z, y, self._P_dense, *self._P_csr, Pz, *self._A_csr, self.q, lo, hi, equalities, n_box, self._constants,
-            mu, self._q_norm,
-        )  # fmt: skip
+        if self._packed is None:
+            if _certify is None:
+                _load_kernel()
+            self._packed = _pack(self._P_dense, self._P_csr, self._A_csr, self._constants)
+        code, estimate, violation, stationarity, value = _certify(
+            z, y, Pz, self.q, lo, hi, equalities, n_box, mu, self._q_norm, *self._packed
+        )
         if code == _ACCEPTED:
             return estimate, violation, stationarity, value
         if code == _NEEDS_COMPLEMENTARITY:  # the gap bound was too loose: the term itself
