@@ -334,9 +334,9 @@ class AnswerChecker:
             n_box = 0
         else:
             Pz = _EMPTY
+        if _certify is None:  # (also in a process that unpickled this checker)
+            _load_kernel()
         if self._packed is None:
-            if _certify is None:
-                _load_kernel()
             self._packed = _pack(self._P_dense, self._P_csr, self._A_csr, self._constants)
         code, estimate, violation, stationarity, value = _certify(
             z, y, Pz, self.q, lo, hi, equalities, n_box, mu, self._q_norm, *self._packed
