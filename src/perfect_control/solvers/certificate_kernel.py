@@ -26,7 +26,8 @@ sign convention ``Pz + q + A'y = 0``) is judged from the point alone:
    is too pessimistic, the one from the computed terms,
    ``gamma (||Pz|| + ||q|| + ||A'y||)`` (the floor of the full check,
    :func:`~perfect_control.solvers.checks.stationarity_error`), then the
-   elementwise one ``gamma (|| |P||z| + |A'||y| ||_2 + ||q||)`` (one more pass).
+   elementwise one ``gamma (|| |P||z| + |A'||y| ||_2 + ||q||)`` (one more pass, paid only when its lower
+   bound ``gamma max(||Pz||, ||A'y||)`` leaves room to accept).
 4. Complementarity: bounded by the largest gap ``g_i`` of a row whose
    multiplier points at a side (``y_i > 0``: ``u_i - (Az)_i``; ``y_i < 0``:
    ``(Az)_i - l_i``), exact for an active-set answer.
@@ -186,7 +187,10 @@ def certify(  # pragma: no cover - compiled
         # the floor from the terms themselves, gamma (||Pz|| + ||q|| + ||A'y||), as the full check's
         # stationarity_error takes it
         estimate = (r_norm + gamma * (math.sqrt(pp) + q_norm + math.sqrt(aa))) / mu
-    if not estimate <= dtol and estimate == estimate:
+    # every entry of |P||z| + |A'||y| is at least |(Pz)_i| and |(A'y)_i|, so the elementwise floor below is at
+    # least gamma max(||Pz||, ||A'y||): its pass (as long as a product with P) is paid only when that can accept
+    least = (r_norm + gamma * (max(math.sqrt(pp), math.sqrt(aa)) + q_norm)) / mu
+    if not estimate <= dtol and estimate == estimate and least <= dtol:
         # the elementwise floor gamma (|| |P||z| + |A'||y| ||_2 + ||q||): the norm products are pessimistic
         t = np.zeros(n)
         for i in range(n):
