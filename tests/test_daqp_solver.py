@@ -249,10 +249,13 @@ def test_auto_in_mpc_and_one_step_qp_by_size_and_structure():
     N = DAQP_MAX_VARIABLES // plant.nu + 1
     large = MPC(plant, N, R=1e-3, u_min=-0.1, u_max=0.1)
     assert (large.formulation, large.solver.name) == ("sparse", "osqp")
-    # one-step QP: DAQP where the stage's Hessian is definite, OSQP on the least-squares (singular) stages
+    # one-step QP: DAQP where the stage's Hessian is definite and on the singular least-squares stage over the
+    # box (certified through CB); OSQP on the unbounded least-squares QP (singular, no box)
     assert OneStepQP(plant).solver_names == ("daqp",)
     assert OneStepQP(plant, "least-squares").solver_names == ("osqp",)
-    assert OneStepQP(plant, u_min=-0.2, u_max=0.2).solver_names == ("osqp", "daqp")
+    assert OneStepQP(plant, u_min=-0.2, u_max=0.2).solver_names == ("daqp", "daqp")
+    assert type(OneStepQP(plant, u_min=-0.2, u_max=0.2).solvers[0]).__name__ == "BoxLeastSquaresSolver"
+    assert OneStepQP(plant, "least-squares", u_min=-0.2, u_max=0.2).solver_names == ("daqp",)
     assert OneStepQP(plant, solver="osqp").solver_names == ("osqp",)
 
 

@@ -400,8 +400,9 @@ def test_records_are_kept_per_step():
     simulate(plant, qp, x0, 4, y_ref=np.ones(plant.ny))
     assert len(qp.history) == 4 and qp.last_records == qp.history[-1]
     assert qp.last_record is qp.last_records[-1] and len(qp.last_records) == 2
-    # solver="auto": OSQP on the singular first stage (M'M), DAQP on the second (the identity Hessian)
-    assert [stage.solver for stage in qp.last_records] == list(qp.solver_names) == ["osqp", "daqp"]
+    # solver="auto": DAQP on both stages, the singular first one (M'M over the box) certified through CB
+    assert [stage.solver for stage in qp.last_records] == list(qp.solver_names) == ["daqp", "daqp"]
+    assert type(qp.solvers[0]).__name__ == "BoxLeastSquaresSolver"
     for stage in qp.last_records:
         assert stage.success and stage.status.startswith("solved" if stage.solver == "osqp" else "optimal")
         assert isinstance(stage.iterations, int) and stage.iterations > 0 and stage.solve_time > 0

@@ -119,8 +119,11 @@ class OneStepQP:
         ``"osqp"``, ``"daqp"``, ``"qpsolvers:<name>"``, ``"casadi:<plugin>"``. ``"auto"`` gives
         each stage the solver of :func:`~perfect_control.solvers.selection.choose_solver`:
         DAQP for a stage with a positive definite Hessian (the min-norm, normal-equations and
-        Tikhonov QPs, the second stage of the bounded min-norm pair), OSQP for a singular one
-        (least squares, the first stage of the bounded pair); :attr:`solver_names` and the
+        Tikhonov QPs, the second stage of the bounded min-norm pair) and for the singular
+        least-squares stage over the box (the first stage of the bounded pair, ``"least-squares"``
+        with bounds: :class:`~perfect_control.solvers.box_least_squares.BoxLeastSquaresSolver`,
+        certified on its active set through ``CB``; ``"daqp"`` gives that stage the same
+        solver), OSQP for the unbounded ``"least-squares"`` QP; :attr:`solver_names` and the
         records' ``solver`` say which ran.
     u_min, u_max:
         Input bounds: ``None``, a scalar, or a length-nu vector; ``-inf`` /
@@ -201,8 +204,10 @@ class OneStepQP:
         self.solver_name = solver
         options = as_solver_options(solver_options)
         self.problem: OneStepProblem = build_one_step_qp(plant, formulation, u_min=u_min, u_max=u_max, eps=eps, tol=tol)
+        factor = self.problem.least_squares_factor  # stage 1, when it is a singular least-squares QP over the box
         self.solvers: tuple[QPSolver, ...] = tuple(
-            make_solver(solver, stage.problem, options, verbose) for stage in self.problem.stages
+            make_solver(solver, stage.problem, options, verbose, least_squares=factor if i == 0 else None)
+            for i, stage in enumerate(self.problem.stages)
         )
         #: The solver of each stage (``"auto"`` resolved).
         self.solver_names: tuple[str, ...] = tuple(s.name for s in self.solvers)
@@ -324,6 +329,4 @@ class OneStepQP:
     def __repr__(self) -> str:
         bounds = ", bounded" if self._bounded else ""
         used = f" ({', '.join(self.solver_names)})" if self.solver_name == "auto" else ""
-        return (
-            f"OneStepQP({self.plant!r}, formulation={self.formulation!r}, solver={self.solver_name!r}{used}{bounds})"
-        )
+        return f"OneStepQP({self.plant!r}, formulation={self.formulation!r}, solver={self.solver_name!r}{used}{bounds})"

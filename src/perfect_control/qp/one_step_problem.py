@@ -76,6 +76,7 @@ from .._validation import as_bounds, as_nonnegative_float, read_only
 from ..core.inverses import cb_rank, least_squares_left_inverse, rank_factorization
 from ..core.plant import Plant, as_plant
 from ..errors import InvalidParameterError, InvalidTypeError
+from ..solvers.box_least_squares import LeastSquaresFactor
 from ..solvers.contract import QPProblem
 from .parametric import ParametricQP
 from .prediction import PredictionModel
@@ -115,8 +116,6 @@ FORMULATION_ERROR: dict[str, str] = {
 DEFAULT_TIKHONOV_EPS = 1e-6
 
 
-
-
 @dataclass(frozen=True)
 class OneStepProblem:
     """The one-step QP(s) of eq. (12) for a plant, in one formulation.
@@ -138,6 +137,8 @@ class OneStepProblem:
         The input bounds (``-inf``/``inf`` where absent).
     eps:
         The Tikhonov weight (``None`` for the other formulations).
+    rank_tolerance:
+        The threshold that decided ``rank M`` (singular values at or below it count as zero).
     """
 
     formulation: str
@@ -149,6 +150,7 @@ class OneStepProblem:
     u_min: np.ndarray
     u_max: np.ndarray
     eps: float | None
+    rank_tolerance: float = 0.0
 
     @property
     def bounded(self) -> bool:
@@ -164,6 +166,18 @@ class OneStepProblem:
     def rank(self) -> int:
         """``rank M``, as decided by the package's rank rule."""
         return self.G.shape[0]
+
+    @property
+    def least_squares_factor(self) -> LeastSquaresFactor | None:
+        """``M`` with its rank tolerance when stage 1 is a least-squares QP over the box with a singular
+        Hessian (``P = M^T M``, bounds, ``rank M < nu``, not ``"tikhonov"``), else ``None``.
+
+        :func:`~perfect_control.solvers.make_solver` gives such a stage to
+        :class:`~perfect_control.solvers.box_least_squares.BoxLeastSquaresSolver`.
+        """
+        if not self.bounded or self.formulation == "tikhonov" or self.rank == self.M.shape[1]:
+            return None
+        return LeastSquaresFactor(self.M, self.rank_tolerance)
 
     @property
     def n_parameters(self) -> int:
@@ -311,7 +325,8 @@ def build_one_step_qp(
     weight = as_nonnegative_float(eps, "eps", positive=True) if formulation == "tikhonov" else None
 
     M = model.Gamma
-    F, G = rank_factorization(M, cb_rank(model.plant.C, model.plant.B, tol).tolerance)
+    rank_tol = float(cb_rank(model.plant.C, model.plant.B, tol).tolerance)
+    F, G = rank_factorization(M, rank_tol)
     W = np.hstack([-model.Phi, -model.H, np.eye(ny)])
     n_p = W.shape[1]
     bounded = bool(np.isfinite(lo).any() or np.isfinite(hi).any())
@@ -359,4 +374,5 @@ def build_one_step_qp(
         u_min=lo,
         u_max=hi,
         eps=weight,
+        rank_tolerance=rank_tol,
     )

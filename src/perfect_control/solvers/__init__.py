@@ -16,8 +16,10 @@ Solver names:
   ``update`` of the changed vectors and the working set kept between solves
   (:mod:`~perfect_control.solvers.daqp_solver`);
 - ``"auto"``: ``"daqp"`` for a small or medium QP with a positive definite
-  Hessian, ``"osqp"`` otherwise (:func:`~perfect_control.solvers.selection.choose_solver`;
-  the solver set up names itself in its records);
+  Hessian, or a least-squares QP over a box whose factor is given
+  (:mod:`~perfect_control.solvers.box_least_squares`), ``"osqp"`` otherwise
+  (:func:`~perfect_control.solvers.selection.choose_solver`; the solver set up
+  names itself in its records);
 - ``"qpsolvers:<name>"``: a backend of qpsolvers, solved afresh each call
   (:mod:`~perfect_control.solvers.qpsolvers_solver`);
 - ``"casadi:<plugin>"``: a CasADi conic plugin
@@ -43,6 +45,7 @@ import qpsolvers
 
 from .._validation import as_nonnegative_float, as_solver_options
 from ..errors import InvalidParameterError, InvalidTypeError
+from .box_least_squares import BoxLeastSquaresSolver, LeastSquaresFactor, is_box
 from .casadi_solver import CasadiSolver, casadi_plugins
 from .contract import (
     DEFAULT_DUAL_TOLERANCE,
@@ -74,6 +77,7 @@ __all__ = [
     "DAQP_MAX_VARIABLES",
     "SolverChoice",
     "choose_solver",
+    "LeastSquaresFactor",
     "QPProblem",
     "QPSolution",
     "QPSolver",
@@ -153,7 +157,14 @@ def available_solvers() -> list[str]:
     return list(_available())
 
 
-def make_solver(name: str, problem: QPProblem, options: dict | None = None, verbose: bool = False) -> QPSolver:
+def make_solver(
+    name: str,
+    problem: QPProblem,
+    options: dict | None = None,
+    verbose: bool = False,
+    *,
+    least_squares: LeastSquaresFactor | None = None,
+) -> QPSolver:
     """Set a solver up once for ``problem``'s matrices.
 
     Parameters
@@ -175,6 +186,12 @@ def make_solver(name: str, problem: QPProblem, options: dict | None = None, verb
         :data:`PRIMAL_TOLERANCE`, :data:`DUAL_TOLERANCE`).
     verbose:
         Let the solver print; by default nothing is printed.
+    least_squares:
+        For a least-squares QP over a box (``P = M^T M``, ``A = I``): the
+        factor ``M`` and its rank tolerance. ``"auto"`` then gives a singular
+        such QP to ``"daqp"`` as well, and ``"daqp"`` is the
+        :class:`~perfect_control.solvers.box_least_squares.BoxLeastSquaresSolver`
+        (DAQP certified on its active set through ``M``); other solvers ignore it.
 
     Raises
     ------
@@ -207,9 +224,11 @@ def make_solver(name: str, problem: QPProblem, options: dict | None = None, verb
                 f"solver 'auto' takes no solver options ({', '.join(map(repr, opts))} given): they belong to one "
                 "solver; name it (solver='osqp' or 'daqp') to pass its options."
             )
-        name = choose_solver(problem).name
+        name = choose_solver(problem, least_squares).name
     if name == "osqp":
         return OSQPSolver(problem, opts, **tols)
+    if name == "daqp" and least_squares is not None and is_box(problem):
+        return BoxLeastSquaresSolver(problem, least_squares, opts, **tols)
     if name == "daqp":
         return DAQPSolver(problem, opts, **tols)
     if family == "qpsolvers" and backend:

@@ -19,7 +19,15 @@ pays only when the QP is large and sparse. The rule
   unbounded problem, and the checks can then certify only the part of the
   answer every minimiser shares;
 
-and to ``"osqp"`` otherwise. Each choice comes with its reason
+and to ``"osqp"`` otherwise, with one exception: a least-squares QP over a
+box (``P = M^T M``, ``A = I``) whose factor ``M`` is given
+(:class:`~perfect_control.solvers.box_least_squares.LeastSquaresFactor`, as
+the bounded one-step QP's first stage passes it) goes to ``"daqp"`` even when
+``P`` is singular: DAQP's proximal iterations solve it, and
+:class:`~perfect_control.solvers.box_least_squares.BoxLeastSquaresSolver`
+certifies the part of the answer every minimiser shares on its active set,
+through the columns of ``M``, in a few matrix-vector products (OSQP plus a
+KKT solve per step cost 30 times a raw DAQP loop there). Each choice comes with its reason
 (:class:`SolverChoice`), which controllers put in their :meth:`settings`
 and records carry as their ``solver``.
 """
@@ -30,6 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .box_least_squares import LeastSquaresFactor, is_box
 from .contract import QPProblem
 
 __all__ = ["AUTO", "DAQP_MAX_VARIABLES", "SolverChoice", "choose_solver"]
@@ -65,11 +74,20 @@ def _positive_definite(P: np.ndarray) -> bool:
     return bool(np.diag(L).min() ** 2 > n * np.finfo(np.float64).eps * scale)
 
 
-def choose_solver(problem: QPProblem) -> SolverChoice:
-    """The solver for ``problem`` by the rule of the module docstring: ``"daqp"`` or ``"osqp"``."""
+def choose_solver(problem: QPProblem, least_squares: LeastSquaresFactor | None = None) -> SolverChoice:
+    """The solver for ``problem`` by the rule of the module docstring: ``"daqp"`` or ``"osqp"``.
+
+    ``least_squares``: the factor ``M`` of ``P = M^T M`` when the problem is a least-squares QP.
+    """
     n = problem.n_variables
     if n > DAQP_MAX_VARIABLES:
         return SolverChoice("osqp", f"{n} variables > {DAQP_MAX_VARIABLES}: a sparse solver scales better")
     if not _positive_definite(problem.P.toarray()):
+        if least_squares is not None and is_box(problem):
+            return SolverChoice(
+                "daqp",
+                f"{n} variables <= {DAQP_MAX_VARIABLES}, least squares over a box with its factor M (singular "
+                "Hessian M'M): DAQP's proximal iterations, certified on the active set through M",
+            )
         return SolverChoice("osqp", "the Hessian is only positive semidefinite: DAQP needs it positive definite")
     return SolverChoice("daqp", f"{n} variables <= {DAQP_MAX_VARIABLES}, positive definite Hessian: active set")
