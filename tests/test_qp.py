@@ -177,9 +177,9 @@ def test_bounds_make_min_norm_lexicographic():
         assert pr.bounded
         box = pr.stages[-1].problem
         A = box.A.toarray()
-        np.testing.assert_array_equal(A[-plant.nu :], np.eye(plant.nu))  # box rows last
-        np.testing.assert_array_equal(box.l[-plant.nu :], lo)
-        np.testing.assert_array_equal(box.u[-plant.nu :], hi)
+        np.testing.assert_array_equal(A[: plant.nu], np.eye(plant.nu))  # box rows first (DAQP's order)
+        np.testing.assert_array_equal(box.l[: plant.nu], lo)
+        np.testing.assert_array_equal(box.u[: plant.nu], hi)
         if formulation in ("min-norm", "normal-equations"):
             assert pr.lexicographic and len(pr.stages) == 2
             stage1, stage2 = pr.stages
@@ -188,8 +188,8 @@ def test_bounds_make_min_norm_lexicographic():
             E = pr.G if formulation == "min-norm" else pr.M.T @ pr.M
             u_star = np.arange(1.0, plant.nu + 1)
             _, l2, u2 = stage2.vectors(u_star)
-            np.testing.assert_allclose(l2[: E.shape[0]], E @ u_star, atol=TOL["kkt"])
-            np.testing.assert_array_equal(l2[: E.shape[0]], u2[: E.shape[0]])
+            np.testing.assert_allclose(l2[plant.nu :], E @ u_star, atol=TOL["kkt"])
+            np.testing.assert_array_equal(l2[plant.nu :], u2[plant.nu :])
             np.testing.assert_array_equal(stage2.problem.P.toarray(), np.eye(plant.nu))
         else:
             assert not pr.lexicographic

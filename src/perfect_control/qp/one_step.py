@@ -251,7 +251,7 @@ class OneStepQP:
             records = (first.record,)
             z = first.z
         else:  # lexicographic: the smallest input with the optimal M u* (u* moved into the box first)
-            u_star = np.clip(first.z, self._lo, self._hi)
+            u_star = np.maximum(np.minimum(first.z, self._hi), self._lo)  # (np.clip's wrapper costs more here)
             q, l, u = self._updates[1](u_star)
             try:
                 second = self.solvers[1].solve(q, l, u)
@@ -263,7 +263,7 @@ class OneStepQP:
         if self.keep_history:
             self.history.append(records)
         if self._bounded:  # the accepted violation (<= primal tolerance) is removed, so bounds hold exactly
-            z = np.clip(z, self._lo, self._hi)
+            z = np.maximum(np.minimum(z, self._hi), self._lo)
         self._last_u = z
         if not self._exact_formulation:
             self._last_p = p.copy()

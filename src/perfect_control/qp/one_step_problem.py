@@ -330,7 +330,8 @@ def build_one_step_qp(
     W = np.hstack([-model.Phi, -model.H, np.eye(ny)])
     n_p = W.shape[1]
     bounded = bool(np.isfinite(lo).any() or np.isfinite(hi).any())
-    # Box rows I u, appended after any equality rows; their vectors do not depend on the parameter.
+    # Box rows I u, before any equality rows (the order of DAQP's rows: its simple bounds first, so the
+    # adapter passes the vectors as they are, with no gather per step); their vectors do not depend on the parameter.
     box_A = np.eye(nu) if bounded else np.zeros((0, nu))
     box_lo, box_hi = (lo, hi) if bounded else (np.zeros(0), np.zeros(0))
     nbox = box_A.shape[0]
@@ -341,11 +342,11 @@ def build_one_step_qp(
         return _stage(hessian, -(M.T @ W), box_A, (box_lo, box_hi), zeros_box, "p = [x; vec(u_past); y_ref]")
 
     def min_norm(E: np.ndarray, E_map: np.ndarray) -> ParametricQP:
-        # min 1/2 ||u||^2 s.t. E u = E_map theta (equality rows), box rows after them.
-        A = np.vstack([E, box_A])
-        eq_map = np.vstack([E_map, np.zeros((nbox, E_map.shape[1]))])
-        l0 = np.concatenate([np.zeros(E.shape[0]), box_lo])
-        u0 = np.concatenate([np.zeros(E.shape[0]), box_hi])
+        # min 1/2 ||u||^2 s.t. E u = E_map theta (equality rows), box rows before them.
+        A = np.vstack([box_A, E])
+        eq_map = np.vstack([np.zeros((nbox, E_map.shape[1])), E_map])
+        l0 = np.concatenate([box_lo, np.zeros(E.shape[0])])
+        u0 = np.concatenate([box_hi, np.zeros(E.shape[0])])
         parameter = "u* (the stage-1 input)" if bounded else "p = [x; vec(u_past); y_ref]"
         return _stage(np.eye(nu), np.zeros((nu, E_map.shape[1])), A, (l0, u0), eq_map, parameter)
 

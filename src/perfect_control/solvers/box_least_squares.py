@@ -94,6 +94,8 @@ _CACHE_BYTES = 1 << 22
 _CORRECTIONS = 3
 
 _OPTIMAL = 1
+#: Up to this many entries a vector's largest entry is taken through a Python list (cheaper than numpy there).
+_LIST_MAX = 64
 _EPS = float(np.finfo(np.float64).eps)
 _clock = time.perf_counter
 _sqrt = math.sqrt
@@ -346,7 +348,7 @@ class BoxLeastSquaresSolver(DAQPSolver):
                 own = self._own_bound(s, point, q, free_mask, nfree, denom, extended=True)
                 if not own <= checker._limit(point):  # NaN fails
                     return None
-            stationarity = float(_max(np.abs(s)))
+            stationarity = max(map(abs, s.tolist())) if s.size <= _LIST_MAX else float(_max(np.abs(s)))
             objective = 0.5 * point.dot(g + q)
             return point, y, own, violation, stationarity, float(objective)
         return None
