@@ -332,3 +332,38 @@ def test_the_own_bound_decides_when_the_tolerance_is_below_it():
             assert solver._certificate(sol.z.copy(), lam, q) is None
         finally:
             solver.checker.dual_tolerance = 1e-6
+
+
+def test_the_compiled_pass_computes_what_numpy_computes_and_propagates_nan():
+    from perfect_control.solvers.box_polish_kernel import polish
+
+    rng = np.random.default_rng(17)
+    for n in (1, 3, 8):
+        M = rng.standard_normal((max(n - 1, 1), n))
+        H = M.T @ M
+        signs = rng.choice([-1.0, 0.0, 1.0], size=n)
+        free = signs == 0
+        hi, lo = rng.uniform(0.5, 2.0, n), -rng.uniform(0.5, 2.0, n)
+        b = np.where(signs > 0, hi, np.where(signs < 0, lo, 0.0))
+        Z = np.zeros((n, n))
+        if free.any():
+            Z[np.ix_(free, free)] = np.linalg.pinv(H[np.ix_(free, free)])
+        side, neg, fm = signs * 1.0, -1.0 * ~free, 1.0 * free
+        z, q = rng.standard_normal(n), rng.standard_normal(n)
+        out = polish(z, q, H, Z, b, side, neg, fm, hi, lo)
+        # numpy, step by step (the oracle)
+        u1 = z * fm + b
+        u = u1 - Z @ (H @ u1 + q)
+        g = H @ u + q
+        y, s = g * neg, g * fm
+        expected = (max((u - hi).max(), (lo - u).max(), 0.0), np.abs(u).max(), (g * side).max(), np.abs(y).max(),
+                    s @ s, u @ u, np.abs(s).max(), 0.5 * u @ (g + q))  # fmt: skip
+        np.testing.assert_allclose(out[0], u, rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(out[1], y, rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(out[2:], expected, rtol=1e-12, atol=1e-13)
+        bad = z.copy()
+        bad[0] = np.nan
+        assert np.isnan(polish(bad, q, H, Z, b, side, neg, fm, hi, lo)[2])  # NaN: the violation is NaN
+        big = q.copy()
+        big[-1] = np.inf
+        assert np.isnan(polish(z, big, H, Z, b, side, neg, fm, hi, lo)[2])

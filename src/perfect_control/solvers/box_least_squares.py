@@ -54,6 +54,10 @@ exact KKT point of that active set, certified in a few matrix–vector products:
    exceeds it (an ill-conditioned ``M_f``), ``s`` is computed again in
    ``numpy.longdouble`` from the same double data, with its smaller floor.
 
+The arithmetic of steps 2-4 is one compiled pass per active set
+(:func:`~perfect_control.solvers.box_polish_kernel.polish`, numba, imported at
+the first certificate); the decisions and the corrections are made in Python.
+
 The returned point is ``u°`` (DAQP's own point serves only to find the active
 set and the component in ``ker M``), its duals ``y°``; the record's
 ``primal_residual`` and ``dual_residual`` are ``u°``'s violation of the box and
@@ -94,12 +98,10 @@ _CACHE_BYTES = 1 << 22
 _CORRECTIONS = 3
 
 _OPTIMAL = 1
-#: Up to this many entries a vector's largest entry is taken through a Python list (cheaper than numpy there).
-_LIST_MAX = 64
+_polish = None  # box_polish_kernel.polish, imported at the first certificate (also in an unpickling process)
 _EPS = float(np.finfo(np.float64).eps)
 _clock = time.perf_counter
 _sqrt = math.sqrt
-_max = np.maximum.reduce
 
 
 @dataclass(frozen=True)
@@ -277,34 +279,35 @@ class BoxLeastSquaresSolver(DAQPSolver):
         factors[key] = entry
         return entry
 
-    def _own_bound(self, s, point, q, free_mask, nfree: float, denom: float, extended: bool = False) -> float:
+    def _own_bound(self, ss: float, uu: float, point, q, free_mask, nfree: float, denom: float, extended=False):
         """``(||s||_2 + floor) / denom``: how far the shared part of ``u°`` may be from an exact minimiser.
 
-        ``floor = sqrt(|f|) gamma (||P||_inf ||u°||_2 + ||q||_2)`` bounds the rounding of the computed
-        ``s`` (:func:`~perfect_control.solvers.checks.residual_floor`). ``extended``: ``s = (P u° + q)_f``
-        computed again in ``numpy.longdouble`` from the same double data, with ``gamma`` scaled to its
-        epsilon (where ``longdouble`` is double, the same figure again). On an ill-conditioned ``M_f`` the
-        double floor alone can exceed the tolerance (seen: ``4e-4`` for a computed ``||s|| / denom`` of
-        ``5e-7`` on a random plant with ``nu = 30``, ``rank CB = 20``, ``|u| ~ 180``).
+        ``ss = ||s||_2^2``, ``uu = ||u°||_2^2``. ``floor = sqrt(|f|) gamma (||P||_inf ||u°||_2 + ||q||_2)``
+        bounds the rounding of the computed ``s`` (:func:`~perfect_control.solvers.checks.residual_floor`).
+        ``extended``: ``s = (P u° + q)_f`` computed again in ``numpy.longdouble`` from the same double data,
+        with ``gamma`` scaled to its epsilon (where ``longdouble`` is double, the same figure again). On an
+        ill-conditioned ``M_f`` the double floor alone can exceed the tolerance (seen: ``4e-4`` for a computed
+        ``||s|| / denom`` of ``5e-7`` on a random plant with ``nu = 30``, ``rank CB = 20``, ``|u| ~ 180``).
         """
         gamma = self._gamma
         if extended:
             g = self._H_long.dot(point.astype(np.longdouble))
             g += q
             s = (g * free_mask).astype(np.float64)
+            ss = float(s.dot(s))
             gamma = self._gamma_long
-        uu = point.dot(point)
-        return (_sqrt(s.dot(s)) + _sqrt(nfree) * gamma * (self._P_norm * _sqrt(uu) + self.checker._q_norm)) / denom
+        return (_sqrt(ss) + _sqrt(nfree) * gamma * (self._P_norm * _sqrt(uu) + self.checker._q_norm)) / denom
 
     def _certificate(self, z: np.ndarray, lam: np.ndarray, q: np.ndarray) -> tuple | None:
         """``(u°, y°, error_estimate, violation, stationarity, objective)`` if the tests of the module
         docstring accept the KKT point of the active set DAQP's ``lam`` indicates (corrected at most
-        :data:`_CORRECTIONS` times), else ``None``."""
+        :data:`_CORRECTIONS` times), else ``None``. The arithmetic is one compiled pass per active set
+        (:func:`~perfect_control.solvers.box_polish_kernel.polish`); the decisions are made here."""
+        polish = _polish if _polish is not None else _load_polish()
         signs = np.sign(lam)
         checker = self.checker
         ptol, dtol = checker.primal_tolerance, checker.dual_tolerance
         hi, lo = self._box
-        H = self._H
         for _ in range(_CORRECTIONS + 1):
             key = signs.tobytes()
             entry = self._factors.get(key)
@@ -313,42 +316,40 @@ class BoxLeastSquaresSolver(DAQPSolver):
             Z, b, side, negative_active, free_mask, nfree, denom = entry
             if not denom > 0.0:
                 return None
-            point = z * free_mask  # u_1: the active variables on their sides
-            point += b
-            g = H.dot(point)  # g_1 = P u_1 + q
-            g += q
-            point -= Z.dot(g)  # u° = u_1 - P_ff^+ g_1: the correction from the (small) residual, not fused
-            g = H.dot(point)  # g° = P u° + q, from the point itself
-            g += q
-            above, below = point - hi, lo - point
-            violation = max(_max(above), _max(below), 0.0)  # NaN propagates and fails below
+            # u° = u_1 - P_ff^+ g_1 (the correction from the small residual g_1 = P u_1 + q, never fused with
+            # u_1), g° = P u° + q from the point itself, and the figures below
+            point, y, violation, point_inf, worst, y_inf, ss, uu, s_inf, objective = polish(
+                z, q, self._H, Z, b, side, negative_active, free_mask, hi, lo
+            )
             if not violation <= ptol:
-                slack = ptol * max(1.0, float(_max(np.abs(point))))
+                slack = ptol * max(1.0, point_inf)
                 if not violation <= slack:  # outside the box: those variables join the active set
-                    if violation != violation:
+                    if violation != violation:  # NaN or inf somewhere
                         return None
                     signs = signs.copy()
-                    signs[above > slack] = 1.0
-                    signs[below > slack] = -1.0
+                    signs[point - hi > slack] = 1.0
+                    signs[lo - point > slack] = -1.0
                     continue
-            wrong = g * side  # y°_a = -g°_a must point at its side: g_i side_i <= ytol
-            y = g * negative_active  # y° = -g° on the active variables, 0 on the free ones
-            worst = _max(wrong)
-            if not worst <= dtol:
-                ytol = dtol * max(1.0, float(_max(np.abs(y))))
+            if not worst <= dtol:  # y°_a = -g°_a must point at its side: g_i side_i <= ytol
+                ytol = dtol * max(1.0, y_inf)
                 if not worst <= ytol:  # a multiplier pointing away from its side: that variable leaves
-                    if worst != worst:
-                        return None
                     signs = signs.copy()
-                    signs[wrong > ytol] = 0.0
+                    signs[-y * side > ytol] = 0.0  # (-y = g on the active variables, where side is not 0)
                     continue
-            s = g * free_mask  # the stationarity residual of (u°, y°): g° on the free variables
-            own = self._own_bound(s, point, q, free_mask, nfree, denom) if nfree else 0.0
+            own = self._own_bound(ss, uu, point, q, free_mask, nfree, denom) if nfree else 0.0
             if not own <= dtol and not own <= checker._limit(point):  # the rounding floor decided: less of it
-                own = self._own_bound(s, point, q, free_mask, nfree, denom, extended=True)
+                own = self._own_bound(ss, uu, point, q, free_mask, nfree, denom, extended=True)
                 if not own <= checker._limit(point):  # NaN fails
                     return None
-            stationarity = max(map(abs, s.tolist())) if s.size <= _LIST_MAX else float(_max(np.abs(s)))
-            objective = 0.5 * point.dot(g + q)
-            return point, y, own, violation, stationarity, float(objective)
+            return point, y, own, violation, s_inf, objective
         return None
+
+
+def _load_polish():
+    """:func:`~perfect_control.solvers.box_polish_kernel.polish`, imported at the first certificate (numba's
+    import is slow)."""
+    global _polish
+    from .box_polish_kernel import polish
+
+    _polish = polish
+    return polish
