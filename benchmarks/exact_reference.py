@@ -12,7 +12,8 @@
   reference.
 - :class:`ExactOneStep`: eq. (12), minimum norm. Without bounds ``pinv(CB) r``;
   with ``|u| <= bound`` the lexicographic pair: scipy's bounded-variable
-  least squares (``lsq_linear(method="bvls")``, an active-set method) for a
+  least squares (``lsq_linear``, bvls and trf, each polished onto its active
+  set and verified by the KKT conditions, :func:`box_least_squares`) for a
   minimiser ``u*`` of ``||M u - r||`` over the box, then quadprog for the
   smallest input over the box with the same ``M u``: ``u = u* + K w``,
   ``K`` an orthonormal basis of ``ker M`` (SVD), a QP in ``w`` feasible at 0.
@@ -111,6 +112,53 @@ class ExactBoxMPC:
         return self.solve(f)[: self.nu]
 
 
+def _polished(M, r, b, u, sweeps: int = 50):
+    """``u`` moved to the exact minimiser of ``||M u - r||`` over ``|u| <= b`` on its active set, the set
+    corrected until the KKT conditions hold (a primal active-set method started from ``u``), or ``None``.
+
+    Fixed: the components at a bound; free: the rest, a minimum-norm least-squares solve (the residual is
+    the unique part). Optimal when the free components are inside the box and the gradient
+    ``g = M'(M u - r)`` is ``<= 0`` at the upper bounds, ``>= 0`` at the lower ones, 0 on the free ones."""
+    nu = u.size
+    at = np.where(u >= b * (1 - 1e-12), 1, np.where(u <= -b * (1 - 1e-12), -1, 0))
+    for _ in range(sweeps):
+        free = at == 0
+        u = np.where(free, 0.0, at * b)
+        if free.any():
+            u[free] = np.linalg.lstsq(M[:, free], r - M @ u, rcond=None)[0]
+        out = free & (np.abs(u) > b)
+        if out.any():  # a free component left the box: the worst one goes to its bound
+            i = int(np.argmax(np.where(out, np.abs(u), 0.0)))
+            at[i] = int(np.sign(u[i]))
+            continue
+        g = M.T @ (M @ u - r)
+        scale = max(1.0, float(np.abs(M.T @ r).max(initial=0.0)))
+        wrong = np.where(at == 1, g, np.where(at == -1, -g, 0.0))  # > 0: the bound holds u back the wrong way
+        if wrong.max(initial=0.0) > 1e-12 * scale:
+            at[int(np.argmax(wrong))] = 0
+            continue
+        if np.abs(g[free]).max(initial=0.0) > 1e-9 * scale:
+            return None
+        return np.clip(u, -b, b)
+    return None if nu else u
+
+
+def box_least_squares(M, r, b, lsq_linear):
+    """A verified minimiser of ``||M u - r||`` over ``|u| <= b``: bvls and trf, each polished onto its active set
+    and checked by the KKT conditions (:func:`_polished`); the smaller residual of those verified. Raises when
+    neither is (the reference refuses to be one). bvls alone was seen to stop short on a rank-deficient
+    (20, 30, 25) plant, by up to 0.4 in the residual."""
+    best = None
+    for method in ("bvls", "trf"):
+        u0 = np.clip(lsq_linear(M, r, bounds=(-b, b), method=method, tol=1e-15, lsmr_tol="auto").x, -b, b)
+        u = _polished(M, r, b, u0)
+        if u is not None and (best is None or np.linalg.norm(M @ u - r) < np.linalg.norm(M @ best - r)):
+            best = u
+    if best is None:
+        raise RuntimeError("exact one-step reference: no verified minimiser of the box least squares")
+    return best
+
+
 class ExactOneStep:
     """Eq. (12), minimum norm: ``pinv(CB) r``; with a box, bvls then quadprog (lexicographic)."""
 
@@ -134,7 +182,7 @@ class ExactOneStep:
         from scipy.optimize import lsq_linear
 
         b = float(self.bound)
-        u_star = np.clip(lsq_linear(self.M, r, bounds=(-b, b), method="bvls", tol=1e-15).x, -b, b)
+        u_star = box_least_squares(self.M, r, b, lsq_linear)
         if self.Nk.shape[1] == 0:
             u = u_star
         else:  # u = u* + K w, K an orthonormal basis of ker M: min 1/2 ||u* + K w||^2 over the box, feasible at w = 0

@@ -57,7 +57,9 @@ A singular ``H``
     small stationarity and complementarity residuals relative to the terms,
     and the error of the part of ``z`` that every minimiser shares; not
     which minimiser was returned. ``solver="auto"`` sends such problems to
-    OSQP (:func:`~perfect_control.solvers.selection.choose_solver`).
+    OSQP (:func:`~perfect_control.solvers.selection.choose_solver`), except a least-squares QP over a box
+    whose factor is given, which goes to
+    :class:`~perfect_control.solvers.box_least_squares.BoxLeastSquaresSolver`.
 
 Options (:data:`DAQP_DEFAULTS`) are DAQP's settings; the adapter checks their
 names and types itself, as ``Model.settings`` accepts any key silently.
