@@ -213,7 +213,8 @@ class OneStepQP:
         self.solver_names: tuple[str, ...] = tuple(s.name for s in self.solvers)
         self._updates = tuple(stage.updates for stage in self.problem.stages)
         self.keep_history, self.history = _history(keep_history)
-        self.last_records: tuple[SolveRecord, ...] = ()
+        self._records: tuple[SolveRecord, ...] = ()
+        self._solutions: tuple | None = None  # the last step's answers, until their records are read
         self._inputs = StepInputBuffer(plant)
         self._bounded = self.problem.bounded
         self._lo, self._hi = self.problem.u_min, self.problem.u_max
@@ -248,7 +249,7 @@ class OneStepQP:
         except SolverError as exc:
             raise self._failed(exc, 0) from None
         if len(self.solvers) == 1:
-            records = (first.record,)
+            solutions = (first,)
             z = first.z
         else:  # lexicographic: the smallest input with the optimal M u* (u* moved into the box first)
             u_star = np.maximum(np.minimum(first.z, self._hi), self._lo)  # (np.clip's wrapper costs more here)
@@ -257,11 +258,11 @@ class OneStepQP:
                 second = self.solvers[1].solve(q, l, u)
             except SolverError as exc:
                 raise self._failed(exc, 1, first.record) from None
-            records = (first.record, second.record)
+            solutions = (first, second)
             z = second.z
-        self.last_records = records
+        self._solutions = solutions  # records built when read (a solver may build them lazily)
         if self.keep_history:
-            self.history.append(records)
+            self.history.append(self.last_records)
         if self._bounded:  # the accepted violation (<= primal tolerance) is removed, so bounds hold exactly
             z = np.maximum(np.minimum(z, self._hi), self._lo)
         self._last_u = z
@@ -281,6 +282,17 @@ class OneStepQP:
         return type(exc)(f"OneStepQP {self.formulation!r} with {self.solver_name!r}{where}: {exc}", exc.record)
 
     # ------------------------------------------------------------- helpers
+    @property
+    def last_records(self) -> tuple[SolveRecord, ...]:
+        """The records of the last step, one per stage (of the stages that ran, when one raised)."""
+        if self._solutions is not None:
+            self._records, self._solutions = tuple(s.record for s in self._solutions), None
+        return self._records
+
+    @last_records.setter
+    def last_records(self, records: tuple[SolveRecord, ...]) -> None:
+        self._records, self._solutions = records, None
+
     @property
     def last_record(self) -> SolveRecord | None:
         """The record of the last solve of the last step (stage 2 when lexicographic)."""

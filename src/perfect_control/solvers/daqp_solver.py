@@ -101,6 +101,7 @@ _OPTIMAL = 1
 _SOFT_OPTIMAL = 2
 _EQUALITY = 5  # DAQP's sense bits ACTIVE | IMMUTABLE
 _isfinite = math.isfinite
+_CLIP_SQUARED = BOUND_CLIP * BOUND_CLIP
 _sqrt = math.sqrt
 _clock = time.perf_counter
 _record = fast_record
@@ -253,8 +254,15 @@ class DAQPSolver(QPSolver):
     # ------------------------------------------------------------ per step
     def solve(self, q=None, l=None, u=None) -> QPSolution:
         """Update what changed (``Model.update``), solve warm started from the last working set, check."""
-        if l is None and u is None and q is not None and not self._resend:
-            return self.solve_linear_term(q)
+        if not self._resend:
+            if l is None and u is None and q is not None:
+                return self.solve_linear_term(q)
+            if q is None and l is u and l is not None and self._all_equalities:
+                return self._solve_equalities(l)
+        return self._solve_general(q, l, u)
+
+    def _solve_general(self, q, l, u) -> QPSolution:
+        """:meth:`solve` for any change of the vectors."""
         checker = self.checker
         checker.take(q, l, u)
         if self._resend:
@@ -314,6 +322,27 @@ class DAQPSolver(QPSolver):
             if accepted is not None:
                 return _later(z, lam, _accepted_record, (self.name, info, accepted, _clock() - t0))
         return self._judge(z, fval, flag, info, t0, tried=flag == _OPTIMAL and self._identity)
+
+    def _solve_equalities(self, b: np.ndarray) -> QPSolution:
+        """:meth:`solve` when every row is an equality ``A z = b`` and only ``b`` changes (the unbounded one-step
+        QP): the same steps, fewer branches; the record built when first read."""
+        if not b.dot(b) < _CLIP_SQUARED:  # NaN, inf, or a side at DAQP's infinity: the general path names it
+            return self._solve_general(None, b, b)
+        checker = self.checker
+        checker.l = checker.u = checker.l_clipped = checker.u_clipped = b  # (what take leaves: |b| < 1e30)
+        model = self._model
+        t0 = _clock()
+        code = model.update(bupper=b, blower=b)
+        if code < 0:
+            self._refuse_update(code)
+        z, fval, flag, info = model.solve()
+        if flag == _OPTIMAL:
+            lam = info["lam"]
+            self._lam = lam
+            accepted = checker.quick_accept(z, lam)
+            if accepted is not None:
+                return _later(z, lam, _accepted_record, (self.name, info, accepted, _clock() - t0))
+        return self._judge(z, fval, flag, info, t0, tried=flag == _OPTIMAL)
 
     def _refuse_update(self, code: int) -> None:
         """Raise when DAQP's ``update`` refused the data (``code < 0``); the next solve sends everything again."""
