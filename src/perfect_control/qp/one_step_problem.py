@@ -76,6 +76,7 @@ from .._validation import as_bounds, as_nonnegative_float, read_only
 from ..core.inverses import cb_rank, least_squares_left_inverse, rank_factorization
 from ..core.plant import Plant, as_plant
 from ..errors import InvalidParameterError, InvalidTypeError
+from ..solvers.box_least_squares import LeastSquaresFactor
 from ..solvers.contract import QPProblem
 from .parametric import ParametricQP
 from .prediction import PredictionModel
@@ -136,6 +137,8 @@ class OneStepProblem:
         The input bounds (``-inf``/``inf`` where absent).
     eps:
         The Tikhonov weight (``None`` for the other formulations).
+    rank_tolerance:
+        The threshold that decided ``rank M`` (singular values at or below it count as zero).
     """
 
     formulation: str
@@ -147,6 +150,7 @@ class OneStepProblem:
     u_min: np.ndarray
     u_max: np.ndarray
     eps: float | None
+    rank_tolerance: float = 0.0
 
     @property
     def bounded(self) -> bool:
@@ -162,6 +166,18 @@ class OneStepProblem:
     def rank(self) -> int:
         """``rank M``, as decided by the package's rank rule."""
         return self.G.shape[0]
+
+    @property
+    def least_squares_factor(self) -> LeastSquaresFactor | None:
+        """``M`` with its rank tolerance when stage 1 is a least-squares QP over the box with a singular
+        Hessian (``P = M^T M``, bounds, ``rank M < nu``, not ``"tikhonov"``), else ``None``.
+
+        :func:`~perfect_control.solvers.make_solver` gives such a stage to
+        :class:`~perfect_control.solvers.box_least_squares.BoxLeastSquaresSolver`.
+        """
+        if not self.bounded or self.formulation == "tikhonov" or self.rank == self.M.shape[1]:
+            return None
+        return LeastSquaresFactor(self.M, self.rank_tolerance)
 
     @property
     def n_parameters(self) -> int:
@@ -309,11 +325,13 @@ def build_one_step_qp(
     weight = as_nonnegative_float(eps, "eps", positive=True) if formulation == "tikhonov" else None
 
     M = model.Gamma
-    F, G = rank_factorization(M, cb_rank(model.plant.C, model.plant.B, tol).tolerance)
+    rank_tol = float(cb_rank(model.plant.C, model.plant.B, tol).tolerance)
+    F, G = rank_factorization(M, rank_tol)
     W = np.hstack([-model.Phi, -model.H, np.eye(ny)])
     n_p = W.shape[1]
     bounded = bool(np.isfinite(lo).any() or np.isfinite(hi).any())
-    # Box rows I u, appended after any equality rows; their vectors do not depend on the parameter.
+    # Box rows I u, before any equality rows (the order of DAQP's rows: its simple bounds first, so the
+    # adapter passes the vectors as they are, with no gather per step); their vectors do not depend on the parameter.
     box_A = np.eye(nu) if bounded else np.zeros((0, nu))
     box_lo, box_hi = (lo, hi) if bounded else (np.zeros(0), np.zeros(0))
     nbox = box_A.shape[0]
@@ -324,11 +342,11 @@ def build_one_step_qp(
         return _stage(hessian, -(M.T @ W), box_A, (box_lo, box_hi), zeros_box, "p = [x; vec(u_past); y_ref]")
 
     def min_norm(E: np.ndarray, E_map: np.ndarray) -> ParametricQP:
-        # min 1/2 ||u||^2 s.t. E u = E_map theta (equality rows), box rows after them.
-        A = np.vstack([E, box_A])
-        eq_map = np.vstack([E_map, np.zeros((nbox, E_map.shape[1]))])
-        l0 = np.concatenate([np.zeros(E.shape[0]), box_lo])
-        u0 = np.concatenate([np.zeros(E.shape[0]), box_hi])
+        # min 1/2 ||u||^2 s.t. E u = E_map theta (equality rows), box rows before them.
+        A = np.vstack([box_A, E])
+        eq_map = np.vstack([np.zeros((nbox, E_map.shape[1])), E_map])
+        l0 = np.concatenate([box_lo, np.zeros(E.shape[0])])
+        u0 = np.concatenate([box_hi, np.zeros(E.shape[0])])
         parameter = "u* (the stage-1 input)" if bounded else "p = [x; vec(u_past); y_ref]"
         return _stage(np.eye(nu), np.zeros((nu, E_map.shape[1])), A, (l0, u0), eq_map, parameter)
 
@@ -357,4 +375,5 @@ def build_one_step_qp(
         u_min=lo,
         u_max=hi,
         eps=weight,
+        rank_tolerance=rank_tol,
     )
