@@ -19,6 +19,8 @@ import scipy.sparse as sp
 from ..errors import InfeasibleError, SolverError
 from .assessment import Assessment, singular_checks
 from .checks import (
+    abs_sums,
+    checker_matrices,
     complementarity_term,
     curvature,
     curvature_from_eigenvalues,
@@ -31,7 +33,7 @@ from .checks import (
     violation_floor,
 )
 from .contract import BOUND_CLIP, DEFAULT_DUAL_TOLERANCE, QPProblem, QPSolution, SolveRecord
-from .kkt import KKTPoint, refine_on_active_set
+from .kkt import ActiveSetRefiner, KKTPoint
 
 __all__ = ["Assessment", "AnswerChecker"]
 
@@ -92,7 +94,8 @@ class AnswerChecker:
       error by orders of magnitude); when it exceeds the
       tolerance the actual error is measured instead: the distance
       ``||z - z_kkt||_inf`` to the verified KKT point of the active set that
-      ``(z, y)`` indicate (:meth:`refine`, a factorisation paid only then).
+      ``(z, y)`` indicate (:meth:`refine`: a factorisation paid only then, or, once
+      refinements recur, a few products with ``P^{-1}`` kept across solves).
       Without such a point the bound decides;
     - with ``mu = 0`` (``P`` singular on the free directions: the minimiser
       is not unique): the stationarity residual ``||r||_inf`` is at most
@@ -129,7 +132,9 @@ class AnswerChecker:
     primal_tolerance, dual_tolerance: the two tolerances above (``dual_tolerance``
         defaults to :data:`~perfect_control.solvers.contract.DEFAULT_DUAL_TOLERANCE`).
     name: the solver's name, for the record and the messages.
-    P, A: dense copies of the problem's matrices (C order).
+    keep_sparse: keep ``P`` and ``A`` sparse when worth it (:func:`~perfect_control.solvers.checks.checker_matrices`):
+        then no dense copy, CSR products, and KKT systems factorised by SuperLU.
+    P, A: dense copies of the problem's matrices (C order), or CSR ones (``sparse`` is then ``True``).
     q, l, u: the current vectors; ``l_clipped``, ``u_clipped`` the bounds clipped at
         ``±``:data:`~perfect_control.solvers.contract.BOUND_CLIP` (what OSQP is given).
     """
@@ -141,14 +146,14 @@ class AnswerChecker:
         dual_tolerance: float | None = None,
         *,
         name: str,
+        keep_sparse: bool = False,
     ) -> None:
         self.name = name
         self.problem = problem
         problem.check_finite(name)
         self.primal_tolerance = float(primal_tolerance)
         self.dual_tolerance = float(DEFAULT_DUAL_TOLERANCE.value if dual_tolerance is None else dual_tolerance)
-        self.P = np.ascontiguousarray(problem.P.toarray(), dtype=np.float64)  # C order: faster products
-        self.A = np.ascontiguousarray(problem.A.toarray(), dtype=np.float64)
+        self.P, self.A, self.sparse = checker_matrices(problem.P, problem.A, keep_sparse)
         self.q = np.array(problem.q, dtype=np.float64)
         self.l = np.array(problem.l, dtype=np.float64)
         self.u = np.array(problem.u, dtype=np.float64)
@@ -161,12 +166,16 @@ class AnswerChecker:
         self._A_csr = sp.csr_matrix(self.A)
         self._packed: tuple | None = None  # (floats, ints) of the compiled pass, laid out at the first check
         self._Pz_outside = n > _PZ_OUTSIDE
-        self._P_dense = self.P if not self._Pz_outside else _EMPTY_2D  # small: the pass's loops on it vectorise
+        self._P_dense = self.P if not (self._Pz_outside or self.sparse) else _EMPTY_2D  # small: the pass's loops
+        # on it vectorise
         self._P_product = self.P if P_csr.nnz > _SPARSE_DENSITY * max(self.P.size, 1) else P_csr
-        self._row_norms = np.linalg.norm(self.A, axis=1)
+        # the full checks' and refinements' products with A and A': CSR when A is large and sparse
+        sparse_A = self.sparse or (m * n > _DENSE_PRODUCT_MAX and self._A_csr.nnz <= _SPARSE_DENSITY * m * n)
+        self._A_prod, self._At_prod = (self._A_csr, self._A_csr.T.tocsr()) if sparse_A else (self.A, None)
+        self._row_norms = np.sqrt(abs_sums(self._A_csr.multiply(self._A_csr), 1))
         self._sqrt_nz = math.sqrt(max(problem.n_variables, 1))
         self._rounding, self._P_norm, self._At_norm = rounding_constants(self.P, self.A)
-        self._A_norm = float(np.abs(self.A).sum(axis=1).max(initial=0.0))  # ||A||_inf, for the violation floor
+        self._A_norm = float(abs_sums(self.A, 1).max(initial=0.0))  # ||A||_inf, for the violation floor
         self._P_lambda_max: float | None = None
         self._q_norm = math.sqrt(self.q.dot(self.q))
         self._violation_factor = violation_floor(1.0, self._rounding, self._A_norm)
@@ -178,6 +187,7 @@ class AnswerChecker:
         self._singular: tuple[float, np.ndarray | None] | None = None  # (mu_plus, kernel), when mu = 0
         self._set_rows(np.zeros(0, dtype=int), np.arange(self.l.size))  # the rows mu was computed for
         self._bounds_changed = False
+        self._refiner = ActiveSetRefiner(self.P, self._A_prod, (problem.P, problem.A))
 
     def take(self, q, l, u) -> None:
         """Keep the vectors of this solve (``None`` keeps the previous one), and ``l``, ``u`` clipped.
@@ -251,10 +261,11 @@ class AnswerChecker:
         self._eq_rows, self._eq_count = block(eq), eq.size
         self._ineq_rows = block(ineq)
         A_ineq = self.A[ineq]
-        nnz = np.count_nonzero(A_ineq)
+        nnz = A_ineq.nnz if self.sparse else np.count_nonzero(A_ineq)
         # a large, sparse block (a sparse MPC's bounds) is multiplied as CSR: scipy's fixed per-call cost
         # is paid back on large blocks
-        sparse = A_ineq.size > _DENSE_PRODUCT_MAX and nnz <= _SPARSE_DENSITY * A_ineq.size
+        size = A_ineq.shape[0] * A_ineq.shape[1]
+        sparse = self.sparse or (size > _DENSE_PRODUCT_MAX and nnz <= _SPARSE_DENSITY * size)
         self._A_ineq = sp.csr_matrix(A_ineq) if sparse else np.ascontiguousarray(A_ineq)
         self._row_norms_ineq = self._row_norms[ineq]
 
@@ -291,7 +302,7 @@ class AnswerChecker:
         into the residual ``r``.
         """
         y = drop_absent_multipliers(y, self.l, self.u)
-        r_inf, r2 = stationarity_error(self.P, self.q, self.A, z, y, self._rounding)
+        r_inf, r2 = stationarity_error(self.P, self.q, self._A_prod, z, y, self._rounding, self._At_prod)
         return r_inf, r2, self._complementarity(z, y, mu)
 
     # ------------------------------------------------------------------ the checks
@@ -315,7 +326,9 @@ class AnswerChecker:
         (each row's term is a minimum that includes ``g_i``; for an
         active-set answer, whose multipliers vanish off its working set, it
         is the rounding of the active rows), and computed here only when that bound
-        is too loose. NaN or inf anywhere gives ``None``. The figures returned (for the record) are
+        is too loose. Once the checker's refiner keeps a factor of ``P``, a bound that refuses a feasible
+        answer gives way to its error measured as :meth:`assess` measures it (:meth:`_measured`), in a few
+        products. NaN or inf anywhere gives ``None``. The figures returned (for the record) are
         the largest violation and ``||r||_inf``; the objective ``1/2 z'Pz + q'z`` is computed
         from the point (``objective``, a solver's own value, is not evidence and is ignored).
 
@@ -343,26 +356,23 @@ class AnswerChecker:
         )
         if code == _ACCEPTED:
             return estimate, violation, stationarity, value
+        limit = self.dual_tolerance * max(1.0, float(np.abs(z).max(initial=0.0)))
         if code == _NEEDS_COMPLEMENTARITY:  # the gap bound was too loose: the term itself
             estimate = estimate + self._complementarity(z, y, mu)
-            if estimate <= self.dual_tolerance * max(1.0, float(np.abs(z).max(initial=0.0))):
+            if estimate <= limit:
                 return estimate, violation, stationarity, value
+        if estimate == estimate and self._refiner.factor:  # the bound refused a feasible answer: measure it
+            measured = self._measured(z, y, mu, Pz if Pz.size else None)[0]
+            if measured <= limit:  # (NaN: refused)
+                return measured, max(violation, 0.0), stationarity, value
         return None
 
-    def refine(self, z: np.ndarray, y: np.ndarray) -> KKTPoint | None:
-        """:func:`~perfect_control.solvers.kkt.refine_on_active_set` on the current data and tolerances."""
-        return refine_on_active_set(
-            self.P,
-            self.q,
-            self.A,
-            self.l,
-            self.u,
-            z,
-            y,
-            primal_tolerance=self.primal_tolerance,
-            dual_tolerance=self.dual_tolerance,
-            sparse=(self.problem.P, self.problem.A),
-        )
+    def refine(self, z: np.ndarray, y: np.ndarray, Pz: np.ndarray | None = None) -> KKTPoint | None:
+        """:func:`~perfect_control.solvers.kkt.refine_on_active_set` on the current data and tolerances, by the
+        checker's :class:`~perfect_control.solvers.kkt.ActiveSetRefiner` (once it keeps a factor of ``P``,
+        :meth:`quick_accept` also measures an answer its bound does not accept; ``Pz``: ``P @ z``, if known)."""
+        tolerances = {"primal_tolerance": self.primal_tolerance, "dual_tolerance": self.dual_tolerance}
+        return self._refiner(self.q, self.A, self.l, self.u, z, y, **tolerances, Pz=Pz)
 
     def assess(self, z: np.ndarray, dual: np.ndarray | None, *, ok: bool, refine: bool = True) -> Assessment:
         """Run the checks of the class docstring on ``(z, dual)``, every figure computed from the point.
@@ -390,7 +400,7 @@ class AnswerChecker:
         if mu > 0.0:  # False for nan: not computed
             assessment = self._bounded_checks(z, y, viol, mu, refine)
         else:
-            assessment = self._singular_checks(z, y, viol, mu)
+            assessment = singular_checks(self, z, y, viol, mu)  # mu = 0 or not computed
         if assessment.accepted and not math.isfinite(assessment.error_estimate):  # never accept without a bound
             return Assessment(
                 viol,
@@ -404,11 +414,11 @@ class AnswerChecker:
 
     def _primal_check(self, z: np.ndarray) -> tuple[float, list[str]]:
         """The constraint violation at ``z`` and the failure it makes, if any (NaN or inf fails)."""
-        viol = primal_violation(self.A, z, self.l, self.u)
+        viol = primal_violation(self._A_prod, z, self.l, self.u)
         tol = self.primal_tolerance
         if viol <= tol:  # False for nan; the relative test is only needed (and paid) above tol
             return viol, []
-        scale = max(1.0, float(np.abs(self.A @ z).max(initial=0.0))) if math.isfinite(viol) else 1.0
+        scale = max(1.0, float(np.abs(self._A_prod @ z).max(initial=0.0))) if math.isfinite(viol) else 1.0
         if viol <= tol * scale and math.isfinite(scale):
             return viol, []
         return viol, [f"constraint violation {viol:.3g} > tolerance {tol:.1g} x max(1, ||Az||_inf) = {tol * scale:.3g}"]
@@ -431,17 +441,10 @@ class AnswerChecker:
         if not refine:
             failure = self._bound_failure(estimate, limit, stationarity, mu, comp)
             return Assessment(viol, stationarity, estimate, (failure,))
-        point = self.refine(z, y)  # the bound is for the worst direction: measure the error
-        if point is None:
+        measured, distance, own_bound, point = self._measured(z, y, mu)  # the bound is for the worst
+        if point is None:  # direction: the error measured
             failure = self._bound_failure(estimate, limit, stationarity, mu, comp)
             return Assessment(viol, stationarity, estimate, (failure,), None, True)
-        distance = float(np.abs(z - point.z).max(initial=0.0))
-        # The KKT point is itself computed in floating point: its residuals are rounding, not zero, and on a
-        # curvature mu they allow an error of ||r_kkt|| / mu. Measured error = distance + that bound: what is
-        # certified, not what is hoped.
-        _, r2_kkt, comp_kkt = self._error_terms(point.z, point.y, mu)
-        own_bound = r2_kkt / mu + comp_kkt
-        measured = distance + own_bound
         failures = ()
         if not measured <= limit:
             failures = (
@@ -452,14 +455,31 @@ class AnswerChecker:
             )
         return Assessment(viol, stationarity, measured, failures, point, True)
 
+    def _measured(self, z, y, mu: float, Pz=None) -> tuple[float, float, float, KKTPoint | None]:
+        """``(measured, distance, own bound, point)``: the error of ``z`` measured against the verified KKT point
+        of its active set (:meth:`refine`); ``(nan, nan, nan, None)`` without such a point.
+
+        The KKT point is itself computed in floating point: its residuals are rounding, not zero, and on a
+        curvature ``mu`` they allow an error of ``||r_kkt|| / mu`` (plus its complementarity term). Measured
+        error = ``||z - z_kkt||_inf`` + that bound: what is certified, not what is hoped.
+        """
+        point = self.refine(z, y, Pz)
+        if point is None:
+            return math.nan, math.nan, math.nan, None
+        distance = float(np.abs(z - point.z).max(initial=0.0))
+        _, r2_kkt, comp_kkt = self._error_terms(point.z, point.y, mu)
+        own_bound = r2_kkt / mu + comp_kkt
+        return distance + own_bound, distance, own_bound, point
+
     def _at_rounding(self, z: np.ndarray, viol: float) -> bool:
         """Whether ``viol`` is at most rounding (:func:`~perfect_control.solvers.checks.violation_floor`)."""
         return viol <= violation_floor(math.sqrt(z.dot(z)), self._rounding, self._A_norm)
 
     def _violation_effect(self, z: np.ndarray, viol: float, mu: float) -> float:
         """:func:`~perfect_control.solvers.checks.violation_effect` on this problem (an SVD, paid only then)."""
-        if self._P_lambda_max is None:
-            self._P_lambda_max = float(np.linalg.norm(self.P, 2)) if self.P.size else 0.0
+        if self._P_lambda_max is None:  # (kept sparse: ||P||_inf, an upper bound of lambda_max)
+            dense = float(np.linalg.norm(self.P, 2)) if self.P.shape[0] and not self.sparse else 0.0
+            self._P_lambda_max = self._P_norm if self.sparse else dense
         return violation_effect(self.A, self.l, self.u, z, viol, self.primal_tolerance, self._P_lambda_max / mu)
 
     def _bound_failure(self, estimate: float, limit: float, stationarity: float, mu: float, comp: float) -> str:
@@ -468,10 +488,6 @@ class AnswerChecker:
             f"{limit:.3g} (stationarity residual ||Pz + q + A'y||_inf = {stationarity:.3g} on the curvature "
             f"mu = {mu:.3g} of P" + (f", complementarity term {comp:.3g})" if comp else ")")
         )
-
-    def _singular_checks(self, z, y, viol: float, mu: float) -> Assessment:
-        """The checks for ``mu = 0`` or not computed: :func:`~perfect_control.solvers.assessment.singular_checks`."""
-        return singular_checks(self, z, y, viol, mu)
 
     def _has_inequalities(self) -> bool:
         """Whether a row that is not an equality exists (at the last :meth:`curvature`)."""
