@@ -112,27 +112,32 @@ class ExactBoxMPC:
         return self.solve(f)[: self.nu]
 
 
-def _polished(M, r, b, u, sweeps: int = 50):
-    """``u`` moved to the exact minimiser of ``||M u - r||`` over ``|u| <= b`` on its active set, the set
-    corrected until the KKT conditions hold (a primal active-set method started from ``u``), or ``None``.
-
-    Fixed: the components at a bound; free: the rest, a minimum-norm least-squares solve (the residual is
-    the unique part). Optimal when the free components are inside the box and the gradient
-    ``g = M'(M u - r)`` is ``<= 0`` at the upper bounds, ``>= 0`` at the lower ones, 0 on the free ones."""
-    nu = u.size
+def _polished(M, r, b, u, sweeps: int = 300):
+    """``u`` moved to the exact minimiser of ``||M u - r||`` over ``|u| <= b`` by a primal active-set method
+    started from it (Lawson-Hanson's steps: on the free set a minimum-norm least-squares solve, a move along the
+    step as far as the box allows, the blocking component fixed at its bound; a bound whose gradient points
+    inward is released), or ``None`` when it does not end at a point meeting the KKT conditions (free
+    components in the box with ``g = M'(M u - r) = 0``, ``g <= 0`` at the upper bounds, ``>= 0`` at the lower)."""
+    u = np.clip(u, -b, b)
     at = np.where(u >= b * (1 - 1e-12), 1, np.where(u <= -b * (1 - 1e-12), -1, 0))
+    u = np.where(at != 0, at * b, u)
+    scale = max(1.0, float(np.abs(M.T @ r).max(initial=0.0)))
     for _ in range(sweeps):
         free = at == 0
-        u = np.where(free, 0.0, at * b)
+        cand = np.where(free, 0.0, at * b)
         if free.any():
-            u[free] = np.linalg.lstsq(M[:, free], r - M @ u, rcond=None)[0]
-        out = free & (np.abs(u) > b)
-        if out.any():  # a free component left the box: the worst one goes to its bound
-            i = int(np.argmax(np.where(out, np.abs(u), 0.0)))
-            at[i] = int(np.sign(u[i]))
+            cand[free] = np.linalg.lstsq(M[:, free], r - M @ cand, rcond=None)[0]
+        step = cand - u
+        with np.errstate(divide="ignore", invalid="ignore"):
+            room = np.where(free & (step > 0), (b - u) / step, np.where(free & (step < 0), (-b - u) / step, np.inf))
+        i = int(np.argmin(room))
+        if room[i] < 1.0:  # blocked: move as far as the box allows, fix the blocking component
+            u = u + max(room[i], 0.0) * step
+            at[i] = 1 if step[i] > 0 else -1
+            u[i] = at[i] * b
             continue
+        u = cand
         g = M.T @ (M @ u - r)
-        scale = max(1.0, float(np.abs(M.T @ r).max(initial=0.0)))
         wrong = np.where(at == 1, g, np.where(at == -1, -g, 0.0))  # > 0: the bound holds u back the wrong way
         if wrong.max(initial=0.0) > 1e-12 * scale:
             at[int(np.argmax(wrong))] = 0
@@ -140,7 +145,7 @@ def _polished(M, r, b, u, sweeps: int = 50):
         if np.abs(g[free]).max(initial=0.0) > 1e-9 * scale:
             return None
         return np.clip(u, -b, b)
-    return None if nu else u
+    return None
 
 
 def box_least_squares(M, r, b, lsq_linear):
