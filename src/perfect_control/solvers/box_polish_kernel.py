@@ -31,6 +31,16 @@ __all__ = ["polish"]
 
 
 @njit(cache=True, nogil=True)
+def _product(M, x, shift, out):  # pragma: no cover (compiled)
+    """``out = M x + shift``."""
+    for i in range(out.size):
+        acc = 0.0
+        for j in range(x.size):
+            acc += M[i, j] * x[j]
+        out[i] = acc + shift[i]
+
+
+@njit(cache=True, nogil=True)
 def polish(z, q, H, Z, b, side, negative_active, free_mask, hi, lo):  # pragma: no cover (compiled)
     """``(u°, y°, violation, ||u°||_inf, max g° side, ||y°||_inf, ||s||^2, ||u°||^2, ||s||_inf, objective)``."""
     n = z.size
@@ -38,24 +48,12 @@ def polish(z, q, H, Z, b, side, negative_active, free_mask, hi, lo):  # pragma: 
     for i in range(n):
         point[i] = z[i] * free_mask[i] + b[i]
     g = np.empty(n)
-    for i in range(n):
-        acc = 0.0
-        for j in range(n):
-            acc += H[i, j] * point[j]
-        g[i] = acc + q[i]
+    _product(H, point, q, g)  # the gradient H u + q
     correction = np.empty(n)
-    for i in range(n):
-        acc = 0.0
-        for j in range(n):
-            acc += Z[i, j] * g[j]
-        correction[i] = acc
+    _product(Z, g, np.zeros(n), correction)
     for i in range(n):
         point[i] -= correction[i]
-    for i in range(n):
-        acc = 0.0
-        for j in range(n):
-            acc += H[i, j] * point[j]
-        g[i] = acc + q[i]
+    _product(H, point, q, g)
     y = np.empty(n)
     violation, point_inf, worst, y_inf, ss, uu, s_inf, objective = 0.0, 0.0, -math.inf, 0.0, 0.0, 0.0, 0.0, 0.0
     finite = True
