@@ -186,7 +186,9 @@ def as_dead_times(value: Any, name: str, size: int, *, integer: bool, minimum: f
     if arr.ndim == 0:
         arr = np.full(size, float(arr))
     elif arr.ndim != 1 or arr.shape[0] != size:
-        raise DimensionError(f"{name} must be one number or one per channel ({size}), got shape {arr.shape}.")
+        raise DimensionError(
+            f"{name} must be one number or one per channel ({size}), got shape {arr.shape}."
+        )
     if not np.isfinite(arr).all():
         i = _first(~np.isfinite(arr))
         raise NonFiniteError(f"{name} must be finite; entry {i} is {arr[i]}.")

@@ -166,3 +166,5 @@ def status_summary(records: list[Any], error: BaseException | None) -> str:
 def max_iterations(records: list[Any]) -> int | None:
     its = [r.iterations for r in records if r is not None and isinstance(getattr(r, "iterations", None), int)]
     return max(its) if its else None
+
+

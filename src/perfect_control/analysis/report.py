@@ -299,3 +299,4 @@ class AgreementReport:
             cells[names.index("ignored_bounds")] = ";".join(m.ignored_bounds)
             body.append([self.plant, *cells])
         return write_csv(path, ["plant", *names], body)
+

@@ -1,1 +1,2 @@
-"""The ``perfect-control`` console script: argument parser, one function per subcommand, ``main``."""
+"""The ``perfect-control`` console script: argument parser, one function per subcommand, ``main``.
+"""

@@ -32,18 +32,15 @@ def _needs_study_extra() -> None:
         except ImportError:
             missing.append(module)
     if missing:
-        raise UsageError(
-            f'{PROG} study: needs {", ".join(missing)}; install them with `pip install "perfect-control[study]"`'
-        )
+        raise UsageError(f"{PROG} study: needs {', '.join(missing)}; install them with "
+                         "`pip install \"perfect-control[study]\"`")
 
 
 def _results_folder(text: str) -> Path:
     path = Path(text)
     if not (path / "parts").is_dir():
-        raise UsageError(
-            f"{PROG} study: {text}: not a results folder (no parts/ in it); "
-            f"run `{PROG} study run STUDY.toml --out {text}` first"
-        )
+        raise UsageError(f"{PROG} study: {text}: not a results folder (no parts/ in it); "
+                         f"run `{PROG} study run STUDY.toml --out {text}` first")
     return path
 
 
@@ -53,35 +50,21 @@ def _run(args: argparse.Namespace) -> int:
     _needs_study_extra()
     if args.scheduler is not None and args.scheduler != "local":
         if args.workers is not None:
-            raise UsageError(
-                f"{PROG} study run: --workers sets the size of a local pool or of --scheduler local; "
-                "with a scheduler address the cluster's own workers run the study"
-            )
+            raise UsageError(f"{PROG} study run: --workers sets the size of a local pool or of --scheduler local; "
+                             "with a scheduler address the cluster's own workers run the study")
         if not re.match(r"^[a-z+]+://\S+$|^\S+:\d+$", args.scheduler):
-            raise UsageError(
-                f"{PROG} study run: --scheduler {args.scheduler!r}: expected 'local' or an address "
-                "such as tcp://host:8786"
-            )
+            raise UsageError(f"{PROG} study run: --scheduler {args.scheduler!r}: expected 'local' or an address "
+                             "such as tcp://host:8786")
     workers = args.workers or (2 if args.scheduler == "local" else 1)
     study = load_study(args.study)
     try:
-        run = run_study(
-            study,
-            args.out,
-            workers=workers,
-            scheduler=args.scheduler,
-            batch_size=args.batch_size,
-            progress=True if args.progress else None,
-            retry_failed=args.retry_failed,
-            fmt=args.format,
-            limit=args.limit,
-        )
+        run = run_study(study, args.out, workers=workers, scheduler=args.scheduler, batch_size=args.batch_size,
+                        progress=True if args.progress else None, retry_failed=args.retry_failed, fmt=args.format,
+                        limit=args.limit)
     except StudyInterrupted as exc:
         print("\n".join(exc.run.lines()), file=sys.stderr)
-        print(
-            f"{PROG} study run: interrupted; the finished batches are saved, run the same command to resume",
-            file=sys.stderr,
-        )
+        print(f"{PROG} study run: interrupted; the finished batches are saved, run the same command to resume",
+              file=sys.stderr)
         return EXIT_INTERRUPTED
     print("\n".join(run.lines()))
     for line in run.errors[:5]:
@@ -144,47 +127,31 @@ def cmd_study(args: argparse.Namespace) -> int:
 def add_study_options(p: argparse.ArgumentParser) -> None:
     """The ``run``, ``summarize`` and ``plot`` subcommands of ``study``."""
     sub = p.add_subparsers(dest="study_command", metavar="SUBCOMMAND", required=True, parser_class=type(p))
-    run = sub.add_parser(
-        "run",
-        help="run a study (resumes: cells already in --out are skipped)",
-        description="Run every cell of STUDY.toml not yet in --out, on one engine; one part file "
-        "per finished batch in OUT/parts/. Ctrl-C keeps the finished batches.",
-    )
+    run = sub.add_parser("run", help="run a study (resumes: cells already in --out are skipped)",
+                         description="Run every cell of STUDY.toml not yet in --out, on one engine; one part file "
+                         "per finished batch in OUT/parts/. Ctrl-C keeps the finished batches.")
     run.add_argument("study", metavar="STUDY.toml", help="the study definition (see comparisons/studies/)")
     run.add_argument("--out", required=True, help="the results folder")
-    run.add_argument(
-        "--workers",
-        type=positive_int,
-        default=None,
-        help="local worker processes (default 1: in this process); with --scheduler local the "
-        "number of Dask workers (default 2)",
-    )
-    run.add_argument(
-        "--scheduler",
-        default=None,
-        metavar="ADDRESS",
-        help="run on Dask: 'local' (a LocalCluster) or a scheduler address tcp://host:8786",
-    )
+    run.add_argument("--workers", type=positive_int, default=None,
+                     help="local worker processes (default 1: in this process); with --scheduler local the "
+                     "number of Dask workers (default 2)")
+    run.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                     help="run on Dask: 'local' (a LocalCluster) or a scheduler address tcp://host:8786")
     run.add_argument("--batch-size", type=positive_int, default=None, help="cells per task (default: automatic)")
     run.add_argument("--format", choices=("parquet", "csv"), default=None, help="part files (default parquet)")
     run.add_argument("--retry-failed", action="store_true", help="run again the cells that raised")
     run.add_argument("--limit", type=positive_int, default=None, help="run at most this many missing cells")
     run.add_argument("--progress", action="store_true", help="show the bar even when stderr is not a terminal")
-    summ = sub.add_parser(
-        "summarize",
-        help="tables per controller and solver, pass/fail against the tolerances",
-        description="Tables of a results folder per controller, per mismatch and per horizon; "
-        "checks against the study's [tolerances] (exit code 1 when one fails).",
-    )
+    summ = sub.add_parser("summarize", help="tables per controller and solver, pass/fail against the tolerances",
+                          description="Tables of a results folder per controller, per mismatch and per horizon; "
+                          "checks against the study's [tolerances] (exit code 1 when one fails).")
     summ.add_argument("results", metavar="RESULTS", help="a results folder written by study run")
     summ.add_argument("--out", default=None, help="also write the summary to a .md or .txt file")
-    plot = sub.add_parser(
-        "plot",
-        help="distribution figures: agreement, spectral radius, cost vs N, unstable share",
-        description="Four PNG figures of a results folder.",
-    )
+    plot = sub.add_parser("plot", help="distribution figures: agreement, spectral radius, cost vs N, unstable share",
+                          description="Four PNG figures of a results folder.")
     plot.add_argument("results", metavar="RESULTS", help="a results folder written by study run")
     plot.add_argument("--out", default=None, help="folder for the figures (default RESULTS/figures)")
     plot.add_argument("--prefix", default="", help="prefix of the figure file names")
     for q in (run, summ, plot):
         q.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks on errors")
+

@@ -403,7 +403,9 @@ def h_inverse(M, H=None, tol: float | None = None) -> np.ndarray:
     """
     M = as_matrix(M, "M")
     ny, nu = M.shape
-    U, s, Vt = _full_row_rank_svd(M, tol, "h_inverse", "Use least_squares_inverse(M, W), defined for every rank.")
+    U, s, Vt = _full_row_rank_svd(
+        M, tol, "h_inverse", "Use least_squares_inverse(M, W), defined for every rank."
+    )
     H = np.zeros((nu - ny, ny)) if H is None else as_matrix(H, "H (nu - ny rows, ny columns)", (nu - ny, ny))
     X = Vt.T @ np.vstack([(U.T / s[:, None]), H @ U.T])
     check_inverse(M, X, ny, what="the H-inverse")

@@ -184,7 +184,9 @@ class Plant:
         return cls(A, B, C, delay, input_delay=input_delay, dt=dt, name=name, description=description)
 
     @classmethod
-    def from_continuous(cls, A, B, C, dt, input_delay=None, *, name: str = "", description: str = "") -> Plant:
+    def from_continuous(
+        cls, A, B, C, dt, input_delay=None, *, name: str = "", description: str = ""
+    ) -> Plant:
         """A plant from a continuous-time model ``x' = A x + B u(t - tau)``, ``y = C x``, sampled at ``dt``.
 
         The inputs are held constant over each sample (zero-order hold,
@@ -471,6 +473,8 @@ def _require_discrete_time(sys, kind: str) -> None:
         return
     if dt == 0:
         raise InvalidParameterError(f"the {kind} is continuous time (dt = 0); the plant is discrete. {hint}")
+
+
 
 
 def _is_continuous(sys) -> bool:

@@ -168,9 +168,8 @@ def _io_delays(value, ny: int, nu: int, integer: bool) -> np.ndarray:
     if arr.ndim == 0:
         arr = np.full((ny, nu), float(arr))
     if arr.shape != (ny, nu):
-        raise DimensionError(
-            f"io_delay must have shape (ny, nu) = ({ny}, {nu}), io_delay[i][j] of output i / input j, got {arr.shape}."
-        )
+        raise DimensionError(f"io_delay must have shape (ny, nu) = ({ny}, {nu}), io_delay[i][j] of output i / input "
+                             f"j, got {arr.shape}.")
     if not np.isfinite(arr).all() or np.any(arr < 0):
         i, j = np.argwhere(~(np.isfinite(arr) & (arr >= 0)))[0]
         raise InvalidParameterError(f"io_delay[{i}][{j}] must be a finite dead time >= 0, got {arr[i, j]}.")

@@ -1,1 +1,2 @@
-"""Files users already have: plant files (TOML, JSON) and trajectories (CSV, JSON)."""
+"""Files users already have: plant files (TOML, JSON) and trajectories (CSV, JSON).
+"""

@@ -45,6 +45,8 @@ from ..solvers.contract import QPProblem
 __all__ = ["ParametricQP"]
 
 
+
+
 def _as_index(idx: np.ndarray) -> slice | np.ndarray:
     """A contiguous ascending index as a slice (a view, not a gather), else the index array itself."""
     if idx.size and idx[-1] - idx[0] == idx.size - 1 and (idx.size == 1 or (np.diff(idx) == 1).all()):

@@ -122,3 +122,4 @@ def singular_checks(checker: Any, z: np.ndarray, y: np.ndarray, viol: float, mu:
             f"(smallest non-zero curvature {mu_plus:.3g} of P; {why})",
         )
     return Assessment(viol, stationarity, measured, failures, point, True)
+

@@ -116,9 +116,8 @@ def _make(plant: Plant, c: Mapping[str, Any]):
         from ...qp.one_step import OneStepQP
 
         extra = {} if c.get("eps") is None else {"eps": c["eps"]}
-        return OneStepQP(
-            plant, c["formulation"], c["solver"], c.get("u_min"), c.get("u_max"), keep_history=False, **extra
-        )
+        return OneStepQP(plant, c["formulation"], c["solver"], c.get("u_min"), c.get("u_max"), keep_history=False,
+                         **extra)
     from ...mpc.controller import MPC
 
     keys = ("Q", "R", "R_delta", "u_min", "u_max", "du_min", "du_max", "y_min", "y_max")
@@ -153,14 +152,8 @@ def _true_plant(model: Plant, eps: float, rng: np.random.Generator) -> Plant:
         return model
     n = model.n
     EA, EB = _unit(rng, (n, n)), _unit(rng, (n, n))
-    return Plant(
-        model.A @ (np.eye(n) + eps * EA),
-        (np.eye(n) + eps * EB) @ model.B,
-        model.C,
-        model.delay,
-        dt=model.dt,
-        name=f"{model.name} (mismatch {eps:g})",
-    )
+    return Plant(model.A @ (np.eye(n) + eps * EA), (np.eye(n) + eps * EB) @ model.B, model.C, model.delay,
+                 dt=model.dt, name=f"{model.name} (mismatch {eps:g})")
 
 
 def _vector(value, size: int, rng: np.random.Generator, scale: float, own: np.ndarray | None, what: str):
@@ -316,9 +309,8 @@ def run_cell(definition: Mapping[str, Any]) -> dict[str, Any]:
         row.update(_measure(definition))
     except Exception as exc:  # noqa: BLE001 - a study survives any cell
         where = traceback.extract_tb(exc.__traceback__)[-1]
-        row.update(
-            status="error", error=f"{type(exc).__name__}: {exc} [{os.path.basename(where.filename)}:{where.lineno}]"
-        )
+        row.update(status="error", error=f"{type(exc).__name__}: {exc} [{os.path.basename(where.filename)}:"
+                                         f"{where.lineno}]")
     row["cell_time"] = time.perf_counter() - t_cell
     return row
 
@@ -326,13 +318,8 @@ def run_cell(definition: Mapping[str, Any]) -> dict[str, Any]:
 def _measure(definition: Mapping[str, Any]) -> dict[str, Any]:
     p, c, s, seed = definition["plant"], definition["controller"], definition["scenario"], definition["seed"]
     model, own_x0 = build_plant(p)
-    out: dict[str, Any] = {
-        "n": model.n,
-        "nu": model.nu,
-        "ny": model.ny,
-        "delay": model.delay,
-        "rank_B": int(np.linalg.matrix_rank(model.B)),
-    }
+    out: dict[str, Any] = {"n": model.n, "nu": model.nu, "ny": model.ny, "delay": model.delay,
+                           "rank_B": int(np.linalg.matrix_rank(model.B))}
     t0 = time.perf_counter()
     controller, hit = build_controller(model, p, c)
     out.update(build_time=time.perf_counter() - t0, cache_hit=hit)
@@ -341,28 +328,16 @@ def _measure(definition: Mapping[str, Any]) -> dict[str, Any]:
     out["spectral_radius"], out["spectral_radius_true"] = _spectral_radius(law, true_plant)
     if s["mode"] == "states":
         rng = _stream(seed, p, 5)
-        qs = [
-            (
-                s["x0_scale"] * rng.standard_normal(model.n),
-                rng.standard_normal((model.delay - 1, model.nu)),
-                _vector(s["y_ref"], model.ny, rng, s["y_ref_scale"], None, "y_ref"),
-            )
-            for _ in range(s["states"])
-        ]
+        qs = [(s["x0_scale"] * rng.standard_normal(model.n),
+               rng.standard_normal((model.delay - 1, model.nu)),
+               _vector(s["y_ref"], model.ny, rng, s["y_ref_scale"], None, "y_ref")) for _ in range(s["states"])]
         t0 = time.perf_counter()
         report = compare_at_states(model, {"c": controller}, qs)
         elapsed = time.perf_counter() - t0
         agreement = report.rows[0]
         out.update(_agreement_columns(agreement, report, []))
-        out.update(
-            time_per_step=elapsed / len(qs),
-            cost=np.nan,
-            cost_law=np.nan,
-            energy=np.nan,
-            peak_u=np.nan,
-            settling_step=np.nan,
-            bound_violation=np.nan,
-        )
+        out.update(time_per_step=elapsed / len(qs), cost=np.nan, cost_law=np.nan, energy=np.nan, peak_u=np.nan,
+                   settling_step=np.nan, bound_violation=np.nan)
         return out
     steps = s["steps"]
     x0 = _vector(s["x0"], model.n, _stream(seed, p, 0), s["x0_scale"], own_x0, "x0")
@@ -370,9 +345,8 @@ def _measure(definition: Mapping[str, Any]) -> dict[str, Any]:
     w = s["disturbance"] * _stream(seed, p, 2).standard_normal((steps, model.n)) if s["disturbance"] else None
     v = s["noise"] * _stream(seed, p, 3).standard_normal((steps, model.n)) if s["noise"] else None
     rec = _run_loop(true_plant, controller, x0, steps, y_ref, w, v)
-    law_rec = (
-        rec if c["kind"] == "law" and c["inverse"] == "pinv" else _run_loop(true_plant, law, x0, steps, y_ref, w, v)
-    )
+    law_rec = rec if c["kind"] == "law" and c["inverse"] == "pinv" else _run_loop(true_plant, law, x0, steps, y_ref,
+                                                                                   w, v)
     out.update(_loop_metrics(model, rec, y_ref, steps, s["settle_tol"]))
     out["cost_law"] = _loop_metrics(model, law_rec, y_ref, steps, s["settle_tol"])["cost"]
     out["bound_violation"] = _bound_violation(np.array(rec.answers).reshape(-1, model.nu), c)
@@ -418,3 +392,4 @@ def rerun_cell(row: Mapping[str, Any]) -> dict[str, Any]:
 
     definition = json.loads(row["definition"]) if isinstance(row["definition"], str) else row["definition"]
     return run_cell(definition)
+

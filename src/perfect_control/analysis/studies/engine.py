@@ -136,9 +136,8 @@ def _progress(total: int, enabled: bool | None, label: str):
         from tqdm.auto import tqdm
     except ImportError:  # the study extra brings tqdm; without it, no bar
         return None
-    return tqdm(
-        total=total, unit="cell", desc=label, file=sys.stderr, disable=not enabled, smoothing=0.05, dynamic_ncols=True
-    )
+    return tqdm(total=total, unit="cell", desc=label, file=sys.stderr, disable=not enabled, smoothing=0.05,
+                dynamic_ncols=True)
 
 
 def _write_definition(out: Path, study: Study, cells: list[Cell]) -> None:
@@ -272,11 +271,8 @@ def _processes(work, run, out, fmt, bar, *, workers: int, max_restarts: int, **_
             if restarts > max_restarts:
                 run.lost_batches += len(pending)
                 return
-            print(
-                f"a worker process died; {len(pending)} batch(es) go to a new pool "
-                f"(restart {restarts} of {max_restarts})",
-                file=sys.stderr,
-            )
+            print(f"a worker process died; {len(pending)} batch(es) go to a new pool "
+                  f"(restart {restarts} of {max_restarts})", file=sys.stderr)
 
 
 def _dask(work, run, out, fmt, bar, *, workers: int, scheduler: str, **_) -> None:
@@ -286,19 +282,16 @@ def _dask(work, run, out, fmt, bar, *, workers: int, scheduler: str, **_) -> Non
 
     cluster = None
     if scheduler == "local":
-        cluster = LocalCluster(
-            n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None, silence_logs=logging.ERROR
-        )
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                               silence_logs=logging.ERROR)
         client = Client(cluster)
     else:
         client = Client(scheduler)
         run.workers = max(1, len(client.scheduler_info().get("workers", {})))
     try:
         token = f"{os.getpid()}-{time.time_ns()}"
-        futures = [
-            client.submit(run_batch, _definitions(b), key=f"study-batch-{token}-{i}", pure=False)
-            for i, b in enumerate(work)
-        ]
+        futures = [client.submit(run_batch, _definitions(b), key=f"study-batch-{token}-{i}", pure=False)
+                   for i, b in enumerate(work)]
         for fut in as_completed(futures):
             try:
                 rows = fut.result()

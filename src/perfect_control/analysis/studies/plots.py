@@ -72,9 +72,8 @@ def plot_agreement_distribution(frame, ax=None):
         _empty(ax, "no QP or MPC cells")
         return fig
     data_total = [np.maximum(rows.loc[rows["controller"] == lab, "max_du"].to_numpy(float), FLOOR) for lab in labels]
-    data_range = [
-        np.maximum(rows.loc[rows["controller"] == lab, "max_du_range"].to_numpy(float), FLOOR) for lab in labels
-    ]
+    data_range = [np.maximum(rows.loc[rows["controller"] == lab, "max_du_range"].to_numpy(float), FLOOR)
+                  for lab in labels]
     pos = np.arange(len(labels))
     import matplotlib
 
@@ -91,9 +90,8 @@ def plot_agreement_distribution(frame, ax=None):
     ax.set_yticks(pos, labels)
     ax.set_xscale("log")
     ax.axvline(1e-7, color="0.3", ls="--", lw=0.8)
-    ax.legend(
-        [b1["boxes"][0], b2["boxes"][0]], ["max ||u - u_law||", "part in range(CB^T)"], loc="best", fontsize="small"
-    )
+    ax.legend([b1["boxes"][0], b2["boxes"][0]], ["max ||u - u_law||", "part in range(CB^T)"], loc="best",
+              fontsize="small")
     ax.set_xlabel(f"over the cells' closed loops (values below {FLOOR:g} drawn at it; dashed: 1e-7)")
     ax.set_title("Agreement with the law per controller and solver")
     return fig
@@ -119,13 +117,8 @@ def plot_spectral_radius(frame, ax=None):
     for eps, group in rows.groupby("mismatch", sort=True):
         values = np.minimum(group["spectral_radius_true"].to_numpy(float), top * (1 - 1e-9))
         unstable = float(np.mean(values >= 1.0))
-        ax.hist(
-            values,
-            bins=bins,
-            histtype="step",
-            lw=1.4,
-            label=f"mismatch {eps:g}: {len(group)} cells, {unstable:.0%} unstable",
-        )
+        ax.hist(values, bins=bins, histtype="step", lw=1.4,
+                label=f"mismatch {eps:g}: {len(group)} cells, {unstable:.0%} unstable")
     ax.axvline(1.0, color="k", ls="--", lw=0.8)
     ax.set_xlabel(f"spectral radius under the law (the model's law on the true plant; > {top:g}: last bin)")
     ax.set_ylabel("cells")

@@ -191,11 +191,8 @@ class Study:
             raise StudyError("<top>", f"a study is a mapping of tables, got {type(data).__name__}", source)
         unknown = set(data) - {"study", "plants", "controllers", "scenarios", "tolerances"}
         if unknown:
-            raise StudyError(
-                sorted(unknown)[0],
-                "unknown table; a study has [study], [[plants]], [[controllers]], [[scenarios]] and [tolerances]",
-                source,
-            )
+            raise StudyError(sorted(unknown)[0], "unknown table; a study has [study], [[plants]], "
+                             "[[controllers]], [[scenarios]] and [tolerances]", source)
         head = dict(data.get("study", {}))
         name = str(head.pop("name", "study"))
         steps = _positive_int(head.pop("steps", 20), "study.steps", source)
@@ -206,19 +203,12 @@ class Study:
         if head:
             raise StudyError(f"study.{sorted(head)[0]}", "unknown field; [study] has name, seeds, steps", source)
         base = Path(base_dir) if base_dir is not None else Path(".")
-        plants = [
-            p for i, raw in enumerate(_table_list(data, "plants", source)) for p in _expand_plant(raw, i, base, source)
-        ]
-        controllers = [
-            c
-            for i, raw in enumerate(_table_list(data, "controllers", source))
-            for c in _expand_controller(raw, i, source)
-        ]
-        scenarios = [
-            s
-            for i, raw in enumerate(data.get("scenarios") or [{"name": "nominal"}])
-            for s in _expand_scenario(raw, i, steps, source)
-        ]
+        plants = [p for i, raw in enumerate(_table_list(data, "plants", source))
+                  for p in _expand_plant(raw, i, base, source)]
+        controllers = [c for i, raw in enumerate(_table_list(data, "controllers", source))
+                       for c in _expand_controller(raw, i, source)]
+        scenarios = [s for i, raw in enumerate(data.get("scenarios") or [{"name": "nominal"}])
+                     for s in _expand_scenario(raw, i, steps, source)]
         tolerances = dict(data.get("tolerances", {}))
         for key, value in tolerances.items():
             if not isinstance(value, (int, float)) or isinstance(value, bool) or not value >= 0:
@@ -332,9 +322,8 @@ def _expand_plant(raw: Mapping[str, Any], i: int, base: Path, source) -> list[di
     seed = raw.get("seed", 0)
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise StudyError(f"{where}.seed", f"an integer >= 0, got {seed!r}", source)
-    ranges = {
-        k: _int_range(raw.get(k, 2 if k != "delay" else 1), f"{where}.{k}", source) for k in ("n", "nu", "ny", "delay")
-    }
+    ranges = {k: _int_range(raw.get(k, 2 if k != "delay" else 1), f"{where}.{k}", source) for k in
+              ("n", "nu", "ny", "delay")}
     rho = _float_range(raw.get("spectral_radius", 0.9), f"{where}.spectral_radius", source)
     ranks = {}
     for k in ("rank", "rank_B", "rank_C"):
@@ -361,12 +350,8 @@ def _check_family(p: dict[str, Any], where: str, source) -> None:
     if p["family"] == "rank_deficient":
         r = p.get("rank", min(n, nu, ny) - 1)
         if not 0 <= r < min(n, nu, ny):
-            raise StudyError(
-                where,
-                f"family 'rank_deficient' needs rank < min(n, nu, ny); drew n={n}, nu={nu}, "
-                f"ny={ny}, rank={r} (make the smallest of n, nu, ny at least 2)",
-                source,
-            )
+            raise StudyError(where, f"family 'rank_deficient' needs rank < min(n, nu, ny); drew n={n}, nu={nu}, "
+                             f"ny={ny}, rank={r} (make the smallest of n, nu, ny at least 2)", source)
     for k, limit in (("rank_B", min(n, nu)), ("rank_C", min(n, ny))):
         if k in p and p[k] > limit:
             raise StudyError(where, f"{k} = {p[k]} exceeds its largest possible value {limit}", source)
@@ -400,11 +385,8 @@ def _expand_controller(raw: Mapping[str, Any], i: int, source) -> list[dict[str,
     allowed = _CONTROLLER_FIELDS[kind]
     extra = set(raw) - {"kind", "name", *allowed}
     if extra:
-        raise StudyError(
-            f"{where}.{sorted(extra)[0]}",
-            f"unknown field; a {kind} controller has {', '.join(allowed)} (and name)",
-            source,
-        )
+        raise StudyError(f"{where}.{sorted(extra)[0]}", f"unknown field; a {kind} controller has "
+                         f"{', '.join(allowed)} (and name)", source)
     out = []
     for one in _sweep(raw, _CONTROLLER_SWEEPS):
         c: dict[str, Any] = {"kind": kind}
@@ -430,9 +412,8 @@ def _expand_scenario(raw: Mapping[str, Any], i: int, steps: int, source) -> list
         raise StudyError(where, f"a table, got {type(raw).__name__}", source)
     extra = set(raw) - set(_SCENARIO_FIELDS)
     if extra:
-        raise StudyError(
-            f"{where}.{sorted(extra)[0]}", f"unknown field; a scenario has {', '.join(_SCENARIO_FIELDS)}", source
-        )
+        raise StudyError(f"{where}.{sorted(extra)[0]}", f"unknown field; a scenario has {', '.join(_SCENARIO_FIELDS)}",
+                         source)
     out = []
     for one in _sweep(raw, _SCENARIO_SWEEPS):
         s = {**_SCENARIO_FIELDS, **one}

@@ -32,78 +32,30 @@ from typing import Any
 from ...errors import InvalidParameterError
 from ...io.atomic import atomic_write
 
-__all__ = [
-    "COLUMNS",
-    "RUN_COLUMNS",
-    "FORMATS",
-    "write_part",
-    "read_results",
-    "done_cells",
-    "part_files",
-    "atomic_write_bytes",
-    "default_format",
-]
+__all__ = ["COLUMNS", "RUN_COLUMNS", "FORMATS", "write_part", "read_results", "done_cells", "part_files",
+           "atomic_write_bytes", "default_format"]
 
 #: Every column of a row and its type ("str", "int", "float", "bool").
 COLUMNS: dict[str, str] = {
     # the cell: its id, its full definition (JSON) and readable inputs
-    "cell_id": "str",
-    "definition": "str",
-    "plant_kind": "str",
-    "plant": "str",
-    "plant_index": "int",
-    "n": "int",
-    "nu": "int",
-    "ny": "int",
-    "delay": "int",
-    "rank_B": "int",
-    "rank_CB": "int",
-    "controller": "str",
-    "controller_kind": "str",
-    "solver": "str",
-    "formulation": "str",
-    "horizon": "int",
-    "scenario": "str",
-    "mode": "str",
-    "mismatch": "float",
-    "noise": "float",
-    "disturbance": "float",
-    "seed": "int",
-    "steps": "int",
+    "cell_id": "str", "definition": "str", "plant_kind": "str", "plant": "str", "plant_index": "int",
+    "n": "int", "nu": "int", "ny": "int", "delay": "int", "rank_B": "int", "rank_CB": "int",
+    "controller": "str", "controller_kind": "str", "solver": "str", "formulation": "str", "horizon": "int",
+    "scenario": "str", "mode": "str", "mismatch": "float", "noise": "float", "disturbance": "float",
+    "seed": "int", "steps": "int",
     # the outcome
-    "status": "str",
-    "error": "str",
-    "verdict": "str",
-    "message": "str",
-    "compared_steps": "int",
+    "status": "str", "error": "str", "verdict": "str", "message": "str", "compared_steps": "int",
     "failed_step": "float",
     # agreement with the law (analysis.agreement)
-    "max_du": "float",
-    "max_du_kernel": "float",
-    "max_du_range": "float",
-    "max_dy": "float",
-    "cost_difference": "float",
-    "max_u_law": "float",
-    "max_r": "float",
+    "max_du": "float", "max_du_kernel": "float", "max_du_range": "float", "max_dy": "float",
+    "cost_difference": "float", "max_u_law": "float", "max_r": "float",
     # the closed loop
-    "cost": "float",
-    "cost_law": "float",
-    "energy": "float",
-    "peak_u": "float",
-    "bound_violation": "float",
-    "spectral_radius": "float",
-    "spectral_radius_true": "float",
-    "settling_step": "float",
+    "cost": "float", "cost_law": "float", "energy": "float", "peak_u": "float", "bound_violation": "float",
+    "spectral_radius": "float", "spectral_radius_true": "float", "settling_step": "float",
     # the solver
-    "solver_status": "str",
-    "iterations": "float",
-    "error_estimate": "float",
+    "solver_status": "str", "iterations": "float", "error_estimate": "float",
     # the run (not part of the cell's result)
-    "time_per_step": "float",
-    "build_time": "float",
-    "cell_time": "float",
-    "cache_hit": "bool",
-    "worker": "str",
+    "time_per_step": "float", "build_time": "float", "cell_time": "float", "cache_hit": "bool", "worker": "str",
 }
 
 #: Columns that depend on who ran the cell, and when.
@@ -187,9 +139,8 @@ def _read_part(path: Path):
     if path.suffix == ".parquet":
         return pd.read_parquet(path)
     dtypes = {name: {"str": str, "int": "int64", "float": "float64", "bool": str}[k] for name, k in COLUMNS.items()}
-    frame = pd.read_csv(
-        path, dtype=dtypes, keep_default_na=False, na_values={n: ["nan"] for n in dtypes if COLUMNS[n] == "float"}
-    )
+    frame = pd.read_csv(path, dtype=dtypes, keep_default_na=False, na_values={n: ["nan"] for n in dtypes
+                                                                               if COLUMNS[n] == "float"})
     for name, kind in COLUMNS.items():
         if kind == "bool":
             frame[name] = frame[name] == "True"

@@ -73,19 +73,10 @@ class StudySummary:
         parts = [f"{self.cells}{expected} cells"]
         for title, (headers, rows) in self.tables.items():
             parts.append(("## " if markdown else "") + title + "\n\n" + fmt(headers, rows))
-        checks = [
-            [
-                c.name,
-                c.subject,
-                format_number(c.value, ".3g"),
-                format_number(c.limit, ".3g"),
-                "pass" if c.passed else "FAIL",
-            ]
-            for c in self.checks
-        ]
-        parts.append(
-            ("## " if markdown else "") + "Checks\n\n" + fmt(["check", "for", "value", "limit", "result"], checks)
-        )
+        checks = [[c.name, c.subject, format_number(c.value, ".3g"), format_number(c.limit, ".3g"),
+                   "pass" if c.passed else "FAIL"] for c in self.checks]
+        parts.append(("## " if markdown else "") + "Checks\n\n" + fmt(["check", "for", "value", "limit", "result"],
+                                                                     checks))
         parts.append("all checks pass" if self.passed else f"{sum(not c.passed for c in self.checks)} check(s) fail")
         return "\n\n".join(parts) + "\n"
 
@@ -118,46 +109,25 @@ def summarize(frame, tolerances: dict[str, float] | None = None, expected: int |
     summary = StudySummary(cells=len(frame), expected=expected)
     ok = frame[frame["status"] == "ok"]
 
-    headers = [
-        "controller",
-        "cells",
-        "raised",
-        "agrees",
-        "ker(CB)",
-        "disagrees",
-        "rejected/failed",
-        "agree (tol)",
-        "median max|du|",
-        "max max|du|",
-        "median |du_range|",
-        "median J/J_law",
-        "max error est.",
-        "median time/step",
-    ]
+    headers = ["controller", "cells", "raised", "agrees", "ker(CB)", "disagrees", "rejected/failed", "agree (tol)",
+               "median max|du|", "max max|du|", "median |du_range|", "median J/J_law", "max error est.",
+               "median time/step"]
     rows: list[list[str]] = []
     by_controller: dict[str, Any] = {}
     for label, group in frame.groupby("controller", sort=True):
         good = group[group["status"] == "ok"]
         verdicts = good["verdict"].value_counts()
         by_controller[label] = group
-        rows.append(
-            [
-                str(label),
-                str(len(group)),
-                str(int((group["status"] != "ok").sum())),
-                str(int(verdicts.get("agrees", 0))),
-                str(int(verdicts.get("not minimum-norm", 0))),
-                str(int(verdicts.get("disagrees", 0))),
-                str(int(verdicts.get("rejected", 0) + verdicts.get("failed", 0))),
-                str(int(_agreeing(good, tol).sum())),
-                _g([_median(good["max_du"])]),
-                _g([_max(good["max_du"])]),
-                _g([_median(good["max_du_range"])]),
-                _g([_median(_cost_ratio(good))], ".3g"),
-                _g([_max(good["error_estimate"])]),
-                _g([_median(good["time_per_step"])], ".3g"),
-            ]
-        )
+        rows.append([
+            str(label), str(len(group)), str(int((group["status"] != "ok").sum())),
+            str(int(verdicts.get("agrees", 0))), str(int(verdicts.get("not minimum-norm", 0))),
+            str(int(verdicts.get("disagrees", 0))),
+            str(int(verdicts.get("rejected", 0) + verdicts.get("failed", 0))),
+            str(int(_agreeing(good, tol).sum())),
+            _g([_median(good["max_du"])]), _g([_max(good["max_du"])]), _g([_median(good["max_du_range"])]),
+            _g([_median(_cost_ratio(good))], ".3g"), _g([_max(good["error_estimate"])]),
+            _g([_median(good["time_per_step"])], ".3g"),
+        ])
     summary.tables["Per controller"] = (headers, rows)
 
     law = ok[ok["controller_kind"] == "law"]
@@ -167,19 +137,10 @@ def summarize(frame, tolerances: dict[str, float] | None = None, expected: int |
     for eps, group in source.groupby("mismatch", sort=True):
         rho = np.asarray(group["spectral_radius_true"], float)
         unstable[float(eps)] = float(np.mean(rho >= 1.0)) if rho.size else math.nan
-        rows.append(
-            [
-                format_number(float(eps), ".3g"),
-                str(len(group)),
-                format_number(unstable[float(eps)], ".3f"),
-                format_number(_median(rho), ".3g"),
-                format_number(_max(rho), ".3g"),
-            ]
-        )
+        rows.append([format_number(float(eps), ".3g"), str(len(group)), format_number(unstable[float(eps)], ".3f"),
+                     format_number(_median(rho), ".3g"), format_number(_max(rho), ".3g")])
     summary.tables["The law's closed loop per model mismatch"] = (
-        ["mismatch", "cells", "share unstable", "median spectral radius", "max spectral radius"],
-        rows,
-    )
+        ["mismatch", "cells", "share unstable", "median spectral radius", "max spectral radius"], rows)
 
     mpc = ok[ok["controller_kind"] == "mpc"]
     if len(mpc):
@@ -188,19 +149,11 @@ def summarize(frame, tolerances: dict[str, float] | None = None, expected: int |
             ratio = _cost_ratio(group)
             finite = ratio[np.isfinite(ratio)]
             q = np.percentile(finite, [25, 50, 75]) if finite.size else [math.nan] * 3
-            rows.append(
-                [
-                    str(int(n_h)),
-                    format_number(float(eps), ".3g"),
-                    str(len(group)),
-                    *(format_number(float(v), ".3g") for v in q),
-                    format_number(float(np.mean(finite < 1.0)) if finite.size else math.nan, ".3f"),
-                ]
-            )
+            rows.append([str(int(n_h)), format_number(float(eps), ".3g"), str(len(group)),
+                         *(format_number(float(v), ".3g") for v in q),
+                         format_number(float(np.mean(finite < 1.0)) if finite.size else math.nan, ".3f")])
         summary.tables["MPC cost over the law's (closed loop, from k = d)"] = (
-            ["N", "mismatch", "cells", "J/J_law q25", "median", "q75", "share below law"],
-            rows,
-        )
+            ["N", "mismatch", "cells", "J/J_law q25", "median", "q75", "share below law"], rows)
 
     for label, group in by_controller.items():
         share = float(np.mean(group["status"] != "ok"))
@@ -212,18 +165,10 @@ def summarize(frame, tolerances: dict[str, float] | None = None, expected: int |
             summary.checks.append(Check("agree_share", label, share, tol["agree_share"], share >= tol["agree_share"]))
         if kind == "mpc" and "mpc_cost_ratio" in tol and len(good):
             med = _median(_cost_ratio(good))
-            summary.checks.append(
-                Check("mpc_cost_ratio", label, med, tol["mpc_cost_ratio"], bool(med <= tol["mpc_cost_ratio"]))
-            )
+            summary.checks.append(Check("mpc_cost_ratio", label, med, tol["mpc_cost_ratio"],
+                                        bool(med <= tol["mpc_cost_ratio"])))
     if "unstable_share" in tol:
         for eps, share in unstable.items():
-            summary.checks.append(
-                Check(
-                    "unstable_share",
-                    f"mismatch {eps:g}",
-                    share,
-                    tol["unstable_share"],
-                    bool(share <= tol["unstable_share"]),
-                )
-            )
+            summary.checks.append(Check("unstable_share", f"mismatch {eps:g}", share, tol["unstable_share"],
+                                        bool(share <= tol["unstable_share"])))
     return summary
