@@ -314,14 +314,7 @@ class DAQPSolver(QPSolver):
         code = model.update(f=q)
         if code < 0:
             self._refuse_update(code)
-        z, fval, flag, info = model.solve()
-        if flag == _OPTIMAL and self._identity:  # the per-step path: the certificate moves z onto the box
-            lam = info["lam"]
-            self._lam = lam
-            accepted = checker.quick_accept(z, lam, n_box=self._ms)
-            if accepted is not None:
-                return _later(z, lam, _accepted_record, (self.name, info, accepted, _clock() - t0))
-        return self._judge(z, fval, flag, info, t0, tried=flag == _OPTIMAL and self._identity)
+        return self._short_answer(*model.solve(), t0)
 
     def _solve_equalities(self, b: np.ndarray) -> QPSolution:
         """:meth:`solve` when every row is an equality ``A z = b`` and only ``b`` changes (the unbounded one-step
@@ -335,14 +328,19 @@ class DAQPSolver(QPSolver):
         code = model.update(bupper=b, blower=b)
         if code < 0:
             self._refuse_update(code)
-        z, fval, flag, info = model.solve()
-        if flag == _OPTIMAL:
+        return self._short_answer(*model.solve(), t0)  # (every row an equality: identity order, no box)
+
+    def _short_answer(self, z: np.ndarray, fval: float, flag: int, info: dict, t0: float) -> QPSolution:
+        """The short paths' end: an optimal answer in DAQP's identity order certified in place (the pass moves
+        ``z`` onto the box), its record built when read; anything else judged by :meth:`_judge`."""
+        tried = flag == _OPTIMAL and self._identity
+        if tried:
             lam = info["lam"]
             self._lam = lam
-            accepted = checker.quick_accept(z, lam)
+            accepted = self.checker.quick_accept(z, lam, n_box=self._ms)
             if accepted is not None:
                 return _later(z, lam, _accepted_record, (self.name, info, accepted, _clock() - t0))
-        return self._judge(z, fval, flag, info, t0, tried=flag == _OPTIMAL)
+        return self._judge(z, fval, flag, info, t0, tried=tried)
 
     def _refuse_update(self, code: int) -> None:
         """Raise when DAQP's ``update`` refused the data (``code < 0``); the next solve sends everything again."""
