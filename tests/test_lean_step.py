@@ -124,3 +124,24 @@ def test_the_closed_loop_of_the_short_step_is_the_plants_own():
         np.testing.assert_allclose(traj.x[k], x, atol=1e-12)
         pending.append(traj.u[k])
         x = plant.A @ x + plant.B @ pending.pop(0)
+
+
+@pytest.mark.parametrize("with_reference", [False, True])
+def test_the_numpy_products_of_large_maps_give_the_inputs_of_the_full_step(monkeypatch, with_reference):
+    """Above COMPILED_MAX the short step takes numpy's products by blocks; forced here on a small plant."""
+    from perfect_control.mpc import lean_step
+
+    monkeypatch.setattr(lean_step, "COMPILED_MAX", 0)
+    plant = random_plant(np.random.default_rng(11), 6, 3, 2, delay=2)
+    kw = dict(Q=1.0, R=1e-3, R_delta=0.1, u_min=-0.05, u_max=0.05)  # R_delta: u(k-1)'s block is not zero
+    short, full = MPC(plant, 8, **kw), MPC(plant, 8, **kw)
+    assert short._lean is not None and short._lean._kernel is None and short._lean._use_prev
+    rng = np.random.default_rng(4)
+    x, hist = rng.standard_normal(plant.n), np.zeros((plant.delay - 1, plant.nu))
+    y_ref = 0.2 * np.ones(plant.ny) if with_reference else None
+    for k in range(10):
+        u = short.control(x, hist, y_ref)
+        plan = full.plan(x.tolist(), hist.tolist(), None if y_ref is None else y_ref.tolist())
+        assert np.abs(u - plan.u[0]).max() <= PATH_TOL * max(1.0, np.abs(u).max()), k
+        x = plant.A @ x + plant.B @ hist[-1] + 0.3 * rng.standard_normal(plant.n)
+        hist = np.vstack([u, hist[:-1]])
