@@ -78,7 +78,9 @@ class StepInputBuffer:
                 bu[...] = u_past
             else:
                 bu[...] = self.plant.check_history(u_past)
-        elif u_past is not None:
+        elif u_past is not None and not (
+            type(u_past) is _ndarray and u_past.shape == bu.shape and u_past.dtype.kind in "fiu"
+        ):  # d = 1: an empty history of the right shape is all there is to check
             self.plant.check_history(u_past)
         if y_ref is None:
             br.fill(0.0)

@@ -45,7 +45,9 @@ from ..core._step_inputs import StepInputBuffer
 from ..core.plant import Plant, as_plant
 from ..errors import InvalidParameterError, SolverError
 from ..solvers import available_solvers, make_solver
+from ..solvers.box_least_squares import BoxLeastSquaresSolver
 from ..solvers.contract import QPSolver, SolveRecord
+from .lexicographic import SecondStageOnActiveSet
 from .one_step_problem import (
     DEFAULT_TIKHONOV_EPS,
     FORMULATION_ERROR,
@@ -212,6 +214,15 @@ class OneStepQP:
         #: The solver of each stage (``"auto"`` resolved).
         self.solver_names: tuple[str, ...] = tuple(s.name for s in self.solvers)
         self._updates = tuple(stage.updates for stage in self.problem.stages)
+        # "auto" with stage 1 certified on an active set: stage 2 first tried in closed form on that active set
+        self._second_stage = None
+        if (
+            solver == "auto"
+            and formulation == "min-norm"
+            and self.problem.lexicographic
+            and isinstance(self.solvers[0], BoxLeastSquaresSolver)
+        ):
+            self._second_stage = SecondStageOnActiveSet(self.problem, *self.solvers)
         self.keep_history, self.history = _history(keep_history)
         self._records: tuple[SolveRecord, ...] = ()
         self._solutions: tuple | None = None  # the last step's answers, until their records are read
@@ -252,10 +263,11 @@ class OneStepQP:
             solutions = (first,)
             z = first.z
         else:  # lexicographic: the smallest input with the optimal M u* (u* moved into the box first)
-            u_star = np.maximum(np.minimum(first.z, self._hi), self._lo)  # (np.clip's wrapper costs more here)
-            q, l, u = self._updates[1](u_star)
             try:
-                second = self.solvers[1].solve(q, l, u)
+                second = None if self._second_stage is None else self._second_stage(first.z, first.dual)
+                if second is None:
+                    u_star = np.maximum(np.minimum(first.z, self._hi), self._lo)  # (np.clip's wrapper costs more)
+                    second = self.solvers[1].solve(*self._updates[1](u_star))
             except SolverError as exc:
                 raise self._failed(exc, 1, first.record) from None
             solutions = (first, second)

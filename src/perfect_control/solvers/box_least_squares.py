@@ -80,7 +80,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import InvalidParameterError
-from .contract import BOUND_CLIP, QPProblem, QPSolution, fast_record
+from .contract import BOUND_CLIP, QPProblem, QPSolution, fast_record, solution_recorded_later
 from .daqp_solver import DAQPSolver
 
 __all__ = ["BOX_LEAST_SQUARES_DEFAULTS", "LeastSquaresFactor", "BoxLeastSquaresSolver", "cache_entries", "is_box"]
@@ -204,6 +204,9 @@ class BoxLeastSquaresSolver(DAQPSolver):
         self._cache_size = cache_entries(n)
         self._factors: dict[bytes, tuple] = {}
         self._side = (checker.l != checker.u).astype(np.float64)  # 0 on an equality row: any sign is right there
+        #: The active set that certified the last answer, as signs (``1``: ``u_i = hi_i``, ``-1``: ``lo_i``,
+        #: ``0``: free), ``None`` when the general checks decided.
+        self.active_set: np.ndarray | None = None
 
     def _restore(self, point) -> str:
         """DAQP set up again (see :class:`DAQPSolver`), the kept factors computed again as they are needed."""
@@ -213,7 +216,8 @@ class BoxLeastSquaresSolver(DAQPSolver):
     # ------------------------------------------------------------ per step
     def solve(self, q=None, l=None, u=None) -> QPSolution:
         """Update ``q``, solve warm started, return the certified KKT point of the active set; else
-        :meth:`DAQPSolver.solve`'s checks."""
+        :meth:`DAQPSolver.solve`'s checks. :attr:`active_set` says which active set certified the answer."""
+        self.active_set = None
         if l is not None or u is not None:  # a new box: the kept factors hold its sides
             try:
                 return DAQPSolver.solve(self, q, l, u)
@@ -223,8 +227,9 @@ class BoxLeastSquaresSolver(DAQPSolver):
         if q is None or self._resend:
             return DAQPSolver.solve(self, q)
         checker = self.checker
-        checker.take(q, None, None)
-        if not checker._q_norm < math.inf:  # NaN or inf in q: the general path refuses it, saying why
+        checker.q = q
+        checker._q_norm = q_norm = _sqrt(q.dot(q))  # (what take does)
+        if not q_norm < math.inf:  # NaN or inf in q: the general path refuses it, saying why
             return DAQPSolver.solve(self, q)
         t0 = _clock()
         model = self._model
@@ -235,13 +240,8 @@ class BoxLeastSquaresSolver(DAQPSolver):
         self._lam = lam
         if flag == _OPTIMAL:
             found = self._certificate(z, lam, q)
-            if found is not None:
-                point, y, estimate, violation, stationarity, objective = found
-                record = fast_record(
-                    self.name, "optimal", True, info["iterations"], objective, violation, stationarity, _clock() - t0,
-                    {"exitflag": flag, "solve_time": info["solve_time"]}, estimate, "",
-                )  # fmt: skip
-                return QPSolution(point, y, record)
+            if found is not None:  # the record built when first read
+                return solution_recorded_later(found[0], found[1], _record, (self.name, info, found, _clock() - t0))
         return DAQPSolver.solve(self, q)  # the general checks (a warm re-solve: the same working set)
 
     def _factor(self, signs: np.ndarray, key: bytes) -> tuple:
@@ -341,8 +341,18 @@ class BoxLeastSquaresSolver(DAQPSolver):
                 own = self._own_bound(ss, uu, point, q, free_mask, nfree, denom, extended=True)
                 if not own <= checker._limit(point):  # NaN fails
                     return None
+            self.active_set = signs
             return point, y, own, violation, s_inf, objective
         return None
+
+
+def _record(name: str, info: dict, found: tuple, elapsed: float):
+    """The record of an answer :meth:`BoxLeastSquaresSolver._certificate` accepted."""
+    estimate, violation, stationarity, objective = found[2:]
+    raw = {"exitflag": _OPTIMAL, "solve_time": info["solve_time"]}
+    return fast_record(
+        name, "optimal", True, info["iterations"], objective, violation, stationarity, elapsed, raw, estimate, ""
+    )
 
 
 def _load_polish():

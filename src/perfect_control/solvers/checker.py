@@ -159,6 +159,7 @@ class AnswerChecker:
         self.u = np.array(problem.u, dtype=np.float64)
         self.l_clipped = np.maximum(self.l, -BOUND_CLIP)
         self.u_clipped = np.minimum(self.u, BOUND_CLIP)
+        self._owns_vectors = False  # whether l, u and their clipped copies are this checker's (take_equalities)
         m, n = self.A.shape
         # the per-step certificate's operands (solvers.certificate_kernel): P and A in CSR form; above
         # _PZ_OUTSIDE variables the product Pz is taken by BLAS (dense) or scipy (sparse) before the pass
@@ -203,10 +204,34 @@ class AnswerChecker:
             self.l = l
             self.l_clipped = np.maximum(l, -BOUND_CLIP)
             self._bounds_changed = True
+            self._owns_vectors = False
         if u is not None:
             self.u = u
             self.u_clipped = np.minimum(u, BOUND_CLIP)
             self._bounds_changed = True
+            self._owns_vectors = False
+
+    def take_equalities(self, rows: slice, values: np.ndarray) -> bool:
+        """Set ``l = u = values`` on ``rows``, equality rows of the current vectors, in place; nothing else
+        changes, so the curvature computed for the current equality rows stays valid (no re-check).
+
+        ``False``, with nothing taken, when a row is not an equality now or ``values`` holds NaN, inf or an
+        entry at or beyond ``±``:data:`~perfect_control.solvers.contract.BOUND_CLIP`. The first call after
+        :meth:`take` copies the vectors (they may be the caller's arrays).
+        """
+        if not values.dot(values) < BOUND_CLIP * BOUND_CLIP:
+            return False
+        if not self._owns_vectors:
+            if not (self.l[rows] == self.u[rows]).all():
+                return False
+            self.l, self.u = self.l.copy(), self.u.copy()
+            self.l_clipped, self.u_clipped = self.l_clipped.copy(), self.u_clipped.copy()
+            self._owns_vectors = True
+        self.l[rows] = values
+        self.u[rows] = values
+        self.l_clipped[rows] = values
+        self.u_clipped[rows] = values
+        return True
 
     # ------------------------------------------------------------------ curvature
     def curvature(self) -> float:

@@ -16,6 +16,7 @@ is the business of :mod:`~perfect_control.solvers.checks`.
 from __future__ import annotations
 
 import copy
+import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, fields, replace
 from functools import cached_property
@@ -130,6 +131,7 @@ class SolveRecord:
 
 _RECORD_FIELDS = tuple(f.name for f in fields(SolveRecord))
 _new = object.__new__
+_clock = time.perf_counter
 
 
 def fast_record(*values: Any) -> SolveRecord:
@@ -215,6 +217,8 @@ class QPSolver(ABC):
     _handles: tuple[str, ...] = ()
     #: What a copy did differently from the original (see the class docstring); ``""`` when nothing.
     restored: str = ""
+    #: Whether the next solve sends every vector again (an adapter with a workspace reads it).
+    _resend: bool = False
 
     def _warm_point(self) -> Any:
         """The warm-start state a copy carries beyond the instance's data (``None``: nothing more)."""
@@ -282,6 +286,55 @@ class QPSolver(ABC):
         """:meth:`solve` with only ``q`` new (a condensed MPC's step); ``q_norm = ||q||_2`` when the caller has
         it. An adapter may take a shorter path here; the answer is checked as in every solve."""
         return self.solve(q=q)
+
+    def accept_point(
+        self,
+        z: np.ndarray,
+        y: np.ndarray,
+        *,
+        source: str,
+        l=None,
+        u=None,
+        equalities: tuple | None = None,
+        iterations: int = 0,
+    ) -> QPSolution | None:
+        """A point computed elsewhere, certified on this solver's problem: the answer if the checker accepts
+        it, else ``None``.
+
+        The problem's vectors become ``l``, ``u`` (``None`` keeps the current one), or with
+        ``equalities = (rows, values)`` only the equality rows ``rows`` change, to ``l = u = values``
+        (:meth:`~perfect_control.solvers.checker.AnswerChecker.take_equalities`; ``None`` is returned when
+        they cannot be taken so). ``(z, y)`` are judged exactly as the solver's own answer would be
+        (:meth:`~perfect_control.solvers.checker.AnswerChecker.quick_accept`: the violation of
+        ``l <= Az <= u`` and the error the KKT residuals imply, from the point; ``y`` in OSQP's sign
+        convention, ``Pz + q + A'y = 0``). The solver itself is not called: its next :meth:`solve` sends
+        every vector again (its library still holds the previous ones). Accepted, the record's status is
+        ``"optimal (<source>; certified, <name> not called)"``, its ``iterations`` those of the source.
+        """
+        checker = self.checker
+        t0 = _clock()
+        if equalities is None:
+            checker.take(None, l, u)
+        elif not checker.take_equalities(*equalities):
+            return None
+        self._vectors_taken_outside()
+        accepted = checker.quick_accept(z, y)
+        if accepted is None:
+            return None
+        return solution_recorded_later(z, y, _point_record, (self.name, source, iterations, accepted, _clock() - t0))
+
+    def _vectors_taken_outside(self) -> None:
+        """The checker holds vectors the solver's library was not given (:meth:`accept_point`): an adapter
+        that keeps them in a workspace (DAQP, OSQP: its ``_resend``) sends them all at its next solve."""
+        self._resend = True
+
+
+def _point_record(name: str, source: str, iterations: int, accepted: tuple, elapsed: float) -> SolveRecord:
+    """The record of a point :meth:`QPSolver.accept_point` accepted."""
+    estimate, violation, stationarity, objective = accepted
+    status = f"optimal ({source}; certified, {name} not called)"
+    return fast_record(name, status, True, iterations, objective, violation, stationarity, elapsed,
+                       {"source": source}, estimate, "")  # fmt: skip
 
 
 @dataclass(frozen=True)
