@@ -17,8 +17,9 @@ free; a variable with ``lo_i = hi_i`` always active), with
   one point when ``c_f`` is in the range of ``G_f``), and
   ``y_G = y_0 + t w``: ``y_0 = -G_f (G_f^T G_f)^{-1} u_f`` the smallest
   solution of ``G_f^T y = -u_f``, ``w = (G G^T)^{-1} G g`` (``G^T w = g``
-  and ``G_f^T w = g_f = 0``: ``w`` moves no stationarity row of a free
-  variable), ``t >= 0`` the smallest that turns every active multiplier with
+  and ``G_f^T w = g_f``, which is 0 when ``f`` holds no variable that stage
+  1 keeps at a side with a non-zero gradient; otherwise ``t = 0``), ``t >= 0``
+  the smallest that turns every active multiplier with
   ``-s_i (G^T w)_i > sqrt(eps) ||G^T w||_inf`` towards its side (stage 1's
   strictly active variables, ``s`` the sides: ``+1`` upper, ``-1`` lower);
 - otherwise the iteration stops (code 2);
@@ -197,8 +198,12 @@ def second_stage(z1, dual, GK, box, signs, tolerances, passes):  # pragma: no co
                 y[n + k] = acc
         # y_box,a = -(b_a + G_a' y_G); with several multipliers, t moves y_G along w first
         t = 0.0
+        floor = _ROOT_EPS * h_inf
         if several:
-            floor = _ROOT_EPS * h_inf
+            for jj in range(nf):  # w must move no stationarity row of a free variable: g_f = 0
+                if abs(h[free[jj]]) > floor:
+                    several = False
+        if several:
             for j in range(n):
                 if s[j] != 0.0 and -s[j] * h[j] > floor:
                     acc = u[j]

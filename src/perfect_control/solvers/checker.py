@@ -160,6 +160,7 @@ class AnswerChecker:
         self.l_clipped = np.maximum(self.l, -BOUND_CLIP)
         self.u_clipped = np.minimum(self.u, BOUND_CLIP)
         self._owns_vectors = False  # whether l, u and their clipped copies are this checker's (take_equalities)
+        self._equality_rows: slice | None = None  # the rows take_equalities checked are equalities
         m, n = self.A.shape
         # the per-step certificate's operands (solvers.certificate_kernel): P and A in CSR form; above
         # _PZ_OUTSIDE variables the product Pz is taken by BLAS (dense) or scipy (sparse) before the pass
@@ -212,7 +213,7 @@ class AnswerChecker:
             self._owns_vectors = False
 
     def take_equalities(self, rows: slice, values: np.ndarray) -> bool:
-        """Set ``l = u = values`` on ``rows``, equality rows of the current vectors, in place; nothing else
+        """Set ``l = u = values`` on ``rows`` (a slice), equality rows of the current vectors, in place; nothing else
         changes, so the curvature computed for the current equality rows stays valid (no re-check).
 
         ``False``, with nothing taken, when a row is not an equality now or ``values`` holds NaN, inf or an
@@ -221,12 +222,14 @@ class AnswerChecker:
         """
         if not values.dot(values) < BOUND_CLIP * BOUND_CLIP:
             return False
-        if not self._owns_vectors:
+        if not self._owns_vectors or rows != self._equality_rows:
             if not (self.l[rows] == self.u[rows]).all():
                 return False
-            self.l, self.u = self.l.copy(), self.u.copy()
-            self.l_clipped, self.u_clipped = self.l_clipped.copy(), self.u_clipped.copy()
-            self._owns_vectors = True
+            if not self._owns_vectors:
+                self.l, self.u = self.l.copy(), self.u.copy()
+                self.l_clipped, self.u_clipped = self.l_clipped.copy(), self.u_clipped.copy()
+                self._owns_vectors = True
+            self._equality_rows = rows  # checked: equality rows of the vectors owned
         self.l[rows] = values
         self.u[rows] = values
         self.l_clipped[rows] = values
