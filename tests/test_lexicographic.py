@@ -127,7 +127,8 @@ def test_the_kernel_corrects_any_starting_active_set_or_says_it_could_not(label,
         sol = first.solve(stage.updates(p)[0])
         u_star, _ = _brute_force(plant.CB, r, lo, hi)
         for start in (np.zeros(nu), np.ones(nu), -np.ones(nu), first.active_set):
-            z, y, c, code, visited = kernel(sol.z, sol.dual, closed._GK, closed._box, start, closed._tolerances, PASSES)
+            z, y, c = np.empty(nu), np.empty(closed._m), np.empty(closed._m - nu)
+            code, visited = kernel(sol.z, sol.dual, closed._GK, closed._box, start, closed._tolerances, PASSES, z, y, c)
             assert 1 <= visited <= PASSES and code in (0, 1, 2, 3)
             if code == 0:  # settled: it is the lexicographic solution, with multipliers that prove it
                 settled += start is first.active_set
@@ -152,7 +153,8 @@ def test_a_pair_that_is_not_the_solution_is_refused_and_the_solver_then_solves_t
     for args, r in steps:
         p = np.concatenate([args[0], np.reshape(args[1], -1), args[2]])
         sol = first.solve(stage1.updates(p)[0])
-        z, y, c, code, _ = kernel(sol.z, sol.dual, closed._GK, closed._box, first.active_set, closed._tolerances, 6)
+        z, y, c = np.empty(nu), np.empty(closed._m), np.empty(closed._m - nu)
+        code, _ = kernel(sol.z, sol.dual, closed._GK, closed._box, first.active_set, closed._tolerances, 6, z, y, c)
         if code:
             continue
         u_star, _ = _brute_force(plant.CB, r, lo, hi)

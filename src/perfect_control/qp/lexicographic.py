@@ -48,6 +48,7 @@ PASSES = 6
 #: What the record of an accepted pair names as its source.
 SOURCE = "the minimum-norm point on an active set corrected from stage 1's"
 
+_empty = np.empty
 _solve = None  # lexicographic_kernel.second_stage, imported at the first step (numba's import is slow)
 
 
@@ -92,6 +93,8 @@ class SecondStageOnActiveSet:
         self._GK = np.ascontiguousarray(np.vstack([G, K]))
         self._box = np.ascontiguousarray(np.vstack([problem.u_min, problem.u_max]), dtype=np.float64)
         self._rows = slice(nu, nu + G.shape[0])  # stage 2's equality rows
+        self._nu, self._m = nu, nu + G.shape[0]
+        self._c = np.empty(G.shape[0])  # G u*, copied by the checker (take_equalities)
         self.first, self.second = first, second
         checker = second.checker
         self._tolerances = np.array([checker.primal_tolerance, checker.dual_tolerance])
@@ -99,12 +102,13 @@ class SecondStageOnActiveSet:
     def __call__(self, z1: np.ndarray, dual: np.ndarray) -> QPSolution | None:
         """Stage 2's answer for stage 1's point ``z1`` (``u* = clip(z1, lo, hi)``) and multipliers ``dual`` if
         the iteration settles and the pair is certified, else ``None`` (stage 2's solver then solves the
-        stage)."""
+        stage). The answer's input is in the box exactly."""
         signs = self.first.active_set
         if signs is None:
             return None
         solve = _solve if _solve is not None else _load_kernel()
-        z, y, c, code, visited = solve(z1, dual, self._GK, self._box, signs, self._tolerances, PASSES)
+        z, y, c = _empty(self._nu), _empty(self._m), self._c  # z, y: the answer's own; c: scratch
+        code, visited = solve(z1, dual, self._GK, self._box, signs, self._tolerances, PASSES, z, y, c)
         if code:
             return None
         # l = u = G u* on the equality rows; the record's iterations: the active sets visited

@@ -95,8 +95,10 @@ def _solve(L, k, x):  # pragma: no cover (compiled)
 
 
 @njit(cache=True, nogil=True)
-def second_stage(z1, dual, GK, box, signs, tolerances, passes):  # pragma: no cover (compiled)
-    """``(u, y, c, code, visited)`` of the module docstring (``visited``: the active sets tried).
+def second_stage(z1, dual, GK, box, signs, tolerances, passes, u, y, c):  # pragma: no cover (compiled)
+    """``(code, visited)`` of the module docstring (``visited``: the active sets tried), with ``u``, ``y``
+    (length ``nu + r``) and ``c`` written into the arrays given; at code 0, ``u`` is moved onto the box (by at
+    most the primal tolerance the iteration accepted).
 
     ``z1``: stage 1's point (``u* = clip(z1, lo, hi)``, the parameter of stage 2); ``dual``: its
     multipliers of the box (``g = -dual``); ``GK = [G; K]`` with ``K = (G G')^{-1} G``; ``box = [lo; hi]``;
@@ -111,7 +113,6 @@ def second_stage(z1, dual, GK, box, signs, tolerances, passes):  # pragma: no co
     for i in range(n):
         if lo[i] == hi[i]:
             s[i] = 1.0
-    c = np.empty(r)
     w = np.empty(r)
     c_inf = 0.0
     for k in range(r):
@@ -130,8 +131,7 @@ def second_stage(z1, dual, GK, box, signs, tolerances, passes):  # pragma: no co
             acc += G[k, j] * w[k]
         h[j] = acc
         h_inf = max(h_inf, abs(acc))
-    u = np.empty(n)
-    y = np.zeros(n + r)
+    y[:] = 0.0
     S = np.empty((max(r, n), max(r, n)))
     x = np.empty(max(r, n))
     cf = np.empty(r)
@@ -172,7 +172,7 @@ def second_stage(z1, dual, GK, box, signs, tolerances, passes):  # pragma: no co
                 for k in range(r):
                     y[n + k] = -x[k]
             else:
-                return u, y, c, 2, visited
+                return 2, visited
         if several:  # (G_f' G_f) u_f = G_f' c_f, y_0 = -G_f (G_f' G_f)^{-1} u_f
             for a in range(nf):
                 for b in range(a + 1):
@@ -181,7 +181,7 @@ def second_stage(z1, dual, GK, box, signs, tolerances, passes):  # pragma: no co
                         acc += G[k, free[a]] * G[k, free[b]]
                     S[a, b] = acc
             if not _cholesky(S, nf):
-                return u, y, c, 2, visited
+                return 2, visited
             for a in range(nf):
                 acc = 0.0
                 for k in range(r):
@@ -222,7 +222,7 @@ def second_stage(z1, dual, GK, box, signs, tolerances, passes):  # pragma: no co
             else:
                 y[j] = 0.0
             if not (abs(u[j]) < math.inf and abs(y[j]) < math.inf):
-                return u, y, c, 2, visited
+                return 2, visited
             u_inf = max(u_inf, abs(u[j]))
             y_inf = max(y_inf, abs(y[j]))
         miss = 0.0  # G u = c
@@ -232,7 +232,7 @@ def second_stage(z1, dual, GK, box, signs, tolerances, passes):  # pragma: no co
                 acc += G[k, j] * u[j]
             miss = max(miss, abs(acc))
         if not miss <= primal_tolerance * max(1.0, c_inf):
-            return u, y, c, 3, visited
+            return 3, visited
         slack = primal_tolerance * max(1.0, u_inf)
         ytol = dual_tolerance * max(1.0, y_inf)
         changed = False
@@ -251,5 +251,7 @@ def second_stage(z1, dual, GK, box, signs, tolerances, passes):  # pragma: no co
                 else:  # by the rounding of the multipliers (at t, one of them is 0): 0
                     y[j] = 0.0
         if not changed:
-            return u, y, c, 0, visited
-    return u, y, c, 1, passes
+            for j in range(n):  # onto the box: the violation accepted above is removed
+                u[j] = min(max(u[j], lo[j]), hi[j])
+            return 0, visited
+    return 1, passes

@@ -259,6 +259,7 @@ class OneStepQP:
             first = self.solvers[0].solve(q, l, u)
         except SolverError as exc:
             raise self._failed(exc, 0) from None
+        clip = self._bounded  # the accepted violation (<= primal tolerance) is removed, so bounds hold exactly
         if len(self.solvers) == 1:
             solutions = (first,)
             z = first.z
@@ -268,6 +269,8 @@ class OneStepQP:
                 if second is None:
                     u_star = np.maximum(np.minimum(first.z, self._hi), self._lo)  # (np.clip's wrapper costs more)
                     second = self.solvers[1].solve(*self._updates[1](u_star))
+                else:
+                    clip = False  # (its answer is in the box exactly)
             except SolverError as exc:
                 raise self._failed(exc, 1, first.record) from None
             solutions = (first, second)
@@ -275,7 +278,7 @@ class OneStepQP:
         self._solutions = solutions  # records built when read (a solver may build them lazily)
         if self.keep_history:
             self.history.append(self.last_records)
-        if self._bounded:  # the accepted violation (<= primal tolerance) is removed, so bounds hold exactly
+        if clip:
             z = np.maximum(np.minimum(z, self._hi), self._lo)
         self._last_u = z
         if not self._exact_formulation:
