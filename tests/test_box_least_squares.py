@@ -350,20 +350,29 @@ def test_the_compiled_pass_computes_what_numpy_computes_and_propagates_nan():
             Z[np.ix_(free, free)] = np.linalg.pinv(H[np.ix_(free, free)])
         side, neg, fm = signs * 1.0, -1.0 * ~free, 1.0 * free
         z, q = rng.standard_normal(n), rng.standard_normal(n)
-        out = polish(z, q, H, Z, b, side, neg, fm, hi, lo)
+        floor_u, floor_q, denom = rng.uniform(0, 1e-12), rng.uniform(0, 1e-12), rng.uniform(0.5, 2.0)
+
+        data = (H, Z, b, side, neg, fm, hi, lo)
+
+        def run(z, q, data=data, floors=(floor_u, floor_q, denom)):
+            point, y = np.full(z.size, np.nan), np.full(z.size, np.nan)  # written in full by the pass
+            return (point, y, *polish(z, q, *data, point, y, *floors))
+
+        out = run(z, q)
         # numpy, step by step (the oracle)
         u1 = z * fm + b
         u = u1 - Z @ (H @ u1 + q)
         g = H @ u + q
         y, s = g * neg, g * fm
         expected = (max((u - hi).max(), (lo - u).max(), 0.0), np.abs(u).max(), (g * side).max(), np.abs(y).max(),
-                    s @ s, u @ u, np.abs(s).max(), 0.5 * u @ (g + q))  # fmt: skip
+                    s @ s, u @ u, np.abs(s).max(), 0.5 * u @ (g + q),
+                    (np.linalg.norm(s) + floor_u * np.linalg.norm(u) + floor_q) / denom)  # fmt: skip
         np.testing.assert_allclose(out[0], u, rtol=1e-13, atol=1e-13)
         np.testing.assert_allclose(out[1], y, rtol=1e-13, atol=1e-13)
         np.testing.assert_allclose(out[2:], expected, rtol=1e-12, atol=1e-13)
         bad = z.copy()
         bad[0] = np.nan
-        assert np.isnan(polish(bad, q, H, Z, b, side, neg, fm, hi, lo)[2])  # NaN: the violation is NaN
+        assert np.isnan(run(bad, q)[2])  # NaN: the violation is NaN
         big = q.copy()
         big[-1] = np.inf
-        assert np.isnan(polish(z, big, H, Z, b, side, neg, fm, hi, lo)[2])
+        assert np.isnan(run(z, big)[2])

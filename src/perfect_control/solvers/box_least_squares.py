@@ -102,6 +102,7 @@ _polish = None  # box_polish_kernel.polish, imported at the first certificate (a
 _EPS = float(np.finfo(np.float64).eps)
 _clock = time.perf_counter
 _sqrt = math.sqrt
+_empty = np.empty
 
 
 @dataclass(frozen=True)
@@ -272,7 +273,9 @@ class BoxLeastSquaresSolver(DAQPSolver):
                 denom = 0.0
         if not (np.abs(b) < BOUND_CLIP).all():  # a multiplier at an absent side: nothing to certify
             denom = 0.0
-        entry = (np.ascontiguousarray(Z), b, signs * self._side, -1.0 * active, 1.0 * ~active, float(free.size), denom)
+        unit = _sqrt(free.size) * self._gamma  # the rounding floor's factor (see _own_bound)
+        entry = (np.ascontiguousarray(Z), b, signs * self._side, -1.0 * active, 1.0 * ~active, float(free.size), denom,
+                 unit)  # fmt: skip
         factors = self._factors
         if len(factors) >= self._cache_size:
             del factors[next(iter(factors))]
@@ -305,6 +308,8 @@ class BoxLeastSquaresSolver(DAQPSolver):
         (:func:`~perfect_control.solvers.box_polish_kernel.polish`); the decisions are made here."""
         polish = _polish if _polish is not None else _load_polish()
         signs = np.sign(lam)
+        point, y = _empty(z.size), _empty(z.size)  # u°, y° (the answer's own arrays)
+        q_norm = self.checker._q_norm
         checker = self.checker
         ptol, dtol = checker.primal_tolerance, checker.dual_tolerance
         hi, lo = self._box
@@ -313,14 +318,15 @@ class BoxLeastSquaresSolver(DAQPSolver):
             entry = self._factors.get(key)
             if entry is None:
                 entry = self._factor(signs, key)
-            Z, b, side, negative_active, free_mask, nfree, denom = entry
+            Z, b, side, negative_active, free_mask, nfree, denom, unit = entry
             if not denom > 0.0:
                 return None
             # u° = u_1 - P_ff^+ g_1 (the correction from the small residual g_1 = P u_1 + q, never fused with
-            # u_1), g° = P u° + q from the point itself, and the figures below
-            point, y, violation, point_inf, worst, y_inf, ss, uu, s_inf, objective = polish(
-                z, q, self._H, Z, b, side, negative_active, free_mask, hi, lo
-            )
+            # u_1), g° = P u° + q from the point itself, the figures below and the bound of _own_bound
+            violation, point_inf, worst, y_inf, ss, uu, s_inf, objective, own = polish(
+                z, q, self._H, Z, b, side, negative_active, free_mask, hi, lo, point, y, unit * self._P_norm,
+                unit * q_norm, denom,
+            )  # fmt: skip
             if not violation <= ptol:
                 slack = ptol * max(1.0, point_inf)
                 if not violation <= slack:  # outside the box: those variables join the active set
@@ -336,7 +342,6 @@ class BoxLeastSquaresSolver(DAQPSolver):
                     signs = signs.copy()
                     signs[-y * side > ytol] = 0.0  # (-y = g on the active variables, where side is not 0)
                     continue
-            own = self._own_bound(ss, uu, point, q, free_mask, nfree, denom) if nfree else 0.0
             if not own <= dtol and not own <= checker._limit(point):  # the rounding floor decided: less of it
                 own = self._own_bound(ss, uu, point, q, free_mask, nfree, denom, extended=True)
                 if not own <= checker._limit(point):  # NaN fails

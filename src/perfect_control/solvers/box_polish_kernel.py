@@ -14,7 +14,11 @@ ones), ``s = g°`` on the free ones, and the figures: the largest violation of
 the box ``max_i max(u°_i - hi_i, lo_i - u°_i, 0)``, ``||u°||_inf``, the
 largest ``g°_i side_i`` (a multiplier pointing away from its side when
 positive), ``||y°||_inf``, ``||s||_2^2``, ``||u°||_2^2``, ``||s||_inf`` and
-the objective ``1/2 u°'(g° + q)``. The products are plain loops in the same
+the objective ``1/2 u°'(g° + q)``; and the certificate's bound
+``(||s||_2 + floor_u ||u°||_2 + floor_q) / denom`` (the caller's rounding
+floor ``sqrt(|f|) gamma (||P||_inf ||u°||_2 + ||q||_2)`` split into its two
+terms). ``u°`` and ``y°`` are written into arrays the caller gives (a new
+array returned by a compiled function costs more than the pass). The products are plain loops in the same
 order as a matrix-vector product (no fast-math reassociation), so the rounding
 analysis of the certificate applies as written. A NaN or inf anywhere makes
 the violation NaN, which every test refuses. The decisions are the caller's.
@@ -41,10 +45,12 @@ def _product(M, x, shift, out):  # pragma: no cover (compiled)
 
 
 @njit(cache=True, nogil=True)
-def polish(z, q, H, Z, b, side, negative_active, free_mask, hi, lo):  # pragma: no cover (compiled)
-    """``(u°, y°, violation, ||u°||_inf, max g° side, ||y°||_inf, ||s||^2, ||u°||^2, ||s||_inf, objective)``."""
+def polish(
+    z, q, H, Z, b, side, negative_active, free_mask, hi, lo, point, y, floor_u, floor_q, denom
+):  # pragma: no cover (compiled)
+    """``(violation, ||u°||_inf, max g° side, ||y°||_inf, ||s||^2, ||u°||^2, ||s||_inf, objective, bound)``, with
+    ``u°`` and ``y°`` written into ``point`` and ``y``; ``bound = (||s||_2 + floor_u ||u°||_2 + floor_q) / denom``."""
     n = z.size
-    point = np.empty(n)
     for i in range(n):
         point[i] = z[i] * free_mask[i] + b[i]
     g = np.empty(n)
@@ -54,7 +60,6 @@ def polish(z, q, H, Z, b, side, negative_active, free_mask, hi, lo):  # pragma: 
     for i in range(n):
         point[i] -= correction[i]
     _product(H, point, q, g)
-    y = np.empty(n)
     violation, point_inf, worst, y_inf, ss, uu, s_inf, objective = 0.0, 0.0, -math.inf, 0.0, 0.0, 0.0, 0.0, 0.0
     finite = True
     for i in range(n):
@@ -81,4 +86,5 @@ def polish(z, q, H, Z, b, side, negative_active, free_mask, hi, lo):  # pragma: 
         objective += p * (gi + q[i])
     if not finite:
         violation = math.nan
-    return point, y, violation, point_inf, worst, y_inf, ss, uu, s_inf, 0.5 * objective
+    bound = (math.sqrt(ss) + floor_u * math.sqrt(uu) + floor_q) / denom
+    return violation, point_inf, worst, y_inf, ss, uu, s_inf, 0.5 * objective, bound
