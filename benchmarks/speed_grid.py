@@ -148,6 +148,14 @@ class CellResult:
     seconds: float = 0.0
 
 
+#: A row whose closed loop takes at most this (seconds) is timed over CHEAP_ROUNDS_FACTOR times the rounds:
+#: the best-of of a step of some 10 µs is the most exposed to bursts of load on a shared machine (seen: every
+#: row of a cell 1.6x slower for one cell), and its rounds cost milliseconds. Every row of such a cell gets
+#: the same number, interleaved as before.
+CHEAP_ROUND = 0.05
+CHEAP_ROUNDS_FACTOR = 3
+
+
 def _run_rows(builders, inputs, ref_u, own_run, tol, rounds, row_budget, log):
     """Build, first call, own run (agreement) and interleaved best-of-k timing of every row.
 
@@ -174,7 +182,8 @@ def _run_rows(builders, inputs, ref_u, own_run, tol, rounds, row_budget, log):
             loop = time.perf_counter() - t0
             res.max_du = float(np.max(np.abs(own_u - ref_u)))
             live[name] = ctrl
-            allowed[name] = max(1, min(rounds, int((row_budget - loop) / max(loop, 1e-9))))
+            wanted = rounds * CHEAP_ROUNDS_FACTOR if loop <= CHEAP_ROUND else rounds
+            allowed[name] = max(1, min(wanted, int((row_budget - loop) / max(loop, 1e-9))))
             if allowed[name] < rounds:
                 res.note = f"{allowed[name]} of {rounds} rounds (budget)"
             log(f"    {name}: built {res.construction:.3g} s, max|du| {res.max_du:.1e}")
@@ -182,7 +191,7 @@ def _run_rows(builders, inputs, ref_u, own_run, tol, rounds, row_budget, log):
             res.status, res.note = "error", f"{type(exc).__name__}: {str(exc)[:160]}"
             log(f"    {name}: ERROR {res.note}")
     names = list(live)
-    for r in range(rounds):
+    for r in range(max(allowed.values(), default=0)):
         for name in names[r % max(len(names), 1) :] + names[: r % max(len(names), 1)]:
             if r >= allowed[name]:
                 continue
@@ -489,8 +498,10 @@ def report_lines(cells: list[CellResult], probes: list[dict], info: dict[str, st
         f"jobs, OPENBLAS_NUM_THREADS={threads}); see `benchmarks/speed_grid.py`. Cost Σ ||y||² + {R_WEIGHT:g} "
         "||u||² (`Q=1, R=1e-3, R_delta=0`), |u| ≤ bound calibrated per cell so that the applied input is at a "
         "bound in 55-78 % of the steps, closed loop from x = 0 driven by a seeded state disturbance. Time per "
-        "closed-loop step: the best over rounds (rows interleaved) of the median over the steps of a replay of "
-        "the reference trajectory's arguments. Every row's own closed loop is checked in the same run against "
+        "closed-loop step: the best over rounds (rows interleaved; a row whose closed loop takes at most "
+        f"{CHEAP_ROUND * 1e3:g} ms gets {CHEAP_ROUNDS_FACTOR}x the rounds, a row out of its budget fewer) of the "
+        "median over the steps of a replay of the reference trajectory's arguments. Every row's own closed loop "
+        "is checked in the same run against "
         "an exact reference (quadprog on the condensed QP built independently, polished and KKT-certified on "
         "its working set; for the one-step QP numpy's pinv, or bvls then quadprog with a box). A ratio "
         "`a/b` > 1 means the package is slower.",

@@ -126,7 +126,10 @@ class OneStepQP:
         with bounds: :class:`~perfect_control.solvers.box_least_squares.BoxLeastSquaresSolver`,
         certified on its active set through ``CB``; ``"daqp"`` gives that stage the same
         solver), OSQP for the unbounded ``"least-squares"`` QP; :attr:`solver_names` and the
-        records' ``solver`` say which ran.
+        records' ``solver`` say which ran. With ``"auto"``, bounds and ``"min-norm"``, stage 2 is
+        first solved in closed form on an active set corrected from stage 1's and certified by
+        its DAQP solver's checks (:mod:`~perfect_control.qp.lexicographic`; its record's status
+        says so); DAQP solves it when that is refused.
     u_min, u_max:
         Input bounds: ``None``, a scalar, or a length-nu vector; ``-inf`` /
         ``inf`` for a missing side. With bounds, ``"min-norm"`` and
