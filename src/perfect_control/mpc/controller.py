@@ -331,6 +331,7 @@ class MPC:
         self._pending: tuple | None = None  # the last step of the short path, until last_plan is read
         self._last_record: SolveRecord | None = None
         self._u_last = np.zeros(plant.nu)
+        self._nu, self._remembers = plant.nu, plant.delay == 1  # (the short step's: u(k-1) kept when d = 1)
         self._zero_ref = np.zeros((N, plant.ny))
         self._zero_ref.setflags(write=False)
         self._fast_theta = FastTheta(plant, N, self._zero_ref, self.qp.theta_slices)
@@ -539,9 +540,9 @@ class MPC:
                 self._refused(exc)
             if step is not None:
                 self._pending = step  # its plan and record are built when read
-                u = step[0].z[: self.plant.nu].copy()
+                u = step[0].z[: self._nu].copy()
                 self.k += 1
-                if self.plant.delay == 1:
+                if self._remembers:
                     self._u_last = u
                 return u
         u = self.plan(x, u_past, y_ref, u_prev=u_prev, u_ref=u_ref, k=k).u[0].copy()

@@ -314,7 +314,15 @@ class DAQPSolver(QPSolver):
         code = model.update(f=q)
         if code < 0:
             self._refuse_update(code)
-        return self._short_answer(*model.solve(), t0)
+        z, fval, flag, info = model.solve()
+        if flag == _OPTIMAL and self._identity:  # (_short_answer's accepting path, one call fewer)
+            lam = info["lam"]
+            self._lam = lam
+            accepted = checker.quick_accept(z, lam, n_box=self._ms)
+            if accepted is not None:
+                return _later(z, lam, _accepted_record, (self.name, info, accepted, _clock() - t0))
+            return self._judge(z, fval, flag, info, t0, tried=True)
+        return self._short_answer(z, fval, flag, info, t0)
 
     def _solve_equalities(self, b: np.ndarray) -> QPSolution:
         """:meth:`solve` when every row is an equality ``A z = b`` and only ``b`` changes (the unbounded one-step
