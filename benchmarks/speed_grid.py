@@ -369,21 +369,24 @@ def construction_probe(quick: bool) -> dict:
 
 
 def batch_against_loop(pc, plant, law, batch: int, steps: int, rounds: int) -> dict:
-    """Best of ``rounds`` of ``simulate_batch`` over ``batch`` seeded initial states, then of a loop of
-    ``simulate`` over the same runs (at most 3 rounds of a loop over more than 1e5 plant-steps: 2-3 s each)."""
+    """Best of ``rounds`` of ``simulate_batch`` over ``batch`` seeded initial states and of a loop of
+    ``simulate`` over the same runs, the rounds interleaved (batch, loop, batch, ...: a burst of load then
+    reaches both; at most 3 rounds of a loop over more than 1e5 plant-steps, 2-3 s each)."""
     X0 = np.random.default_rng(2).standard_normal((batch, plant.n))
     y_ref = np.random.default_rng(3).standard_normal(plant.ny)
-    best = {}
-    for name, fn in (
-        ("batch", lambda: pc.simulate_batch(plant, law, X0, steps, y_ref=y_ref)),
-        ("loop", lambda: [pc.simulate(plant, law, x0, steps, y_ref=y_ref) for x0 in X0]),
-    ):
-        ts = []
-        for _ in range(min(rounds, 3) if name == "loop" and batch * steps > 10**5 else rounds):
-            t0 = time.perf_counter()
-            fn()
-            ts.append(time.perf_counter() - t0)
-        best[name] = min(ts)
+    runs = {
+        "batch": (rounds, lambda: pc.simulate_batch(plant, law, X0, steps, y_ref=y_ref)),
+        "loop": (min(rounds, 3) if batch * steps > 10**5 else rounds,
+                 lambda: [pc.simulate(plant, law, x0, steps, y_ref=y_ref) for x0 in X0]),
+    }  # fmt: skip
+    times: dict[str, list[float]] = {name: [] for name in runs}
+    for r in range(rounds):
+        for name, (count, fn) in runs.items():
+            if r < count:
+                t0 = time.perf_counter()
+                fn()
+                times[name].append(time.perf_counter() - t0)
+    best = {name: min(ts) for name, ts in times.items()}
     u_b = pc.simulate_batch(plant, law, X0, steps, y_ref=y_ref).u
     u_l = np.stack([pc.simulate(plant, law, x0, steps, y_ref=y_ref).u for x0 in X0])
     return {"batch": batch, "steps": steps, "batch s": best["batch"], "loop s": best["loop"],
