@@ -370,8 +370,10 @@ def construction_probe(quick: bool) -> dict:
 
 def batch_against_loop(pc, plant, law, batch: int, steps: int, rounds: int) -> dict:
     """Best of ``rounds`` of ``simulate_batch`` over ``batch`` seeded initial states and of a loop of
-    ``simulate`` over the same runs, the rounds interleaved (batch, loop, batch, ...: a burst of load then
-    reaches both; at most 3 rounds of a loop over more than 1e5 plant-steps, 2-3 s each)."""
+    ``simulate`` over the same runs (at most 3 rounds of a loop over more than 1e5 plant-steps, 2-3 s each),
+    in two blocks each, batch, loop, batch, loop: a burst of load during one block leaves the other, and the
+    rounds within a block run one after the other, as a benchmark of either alone would (rounds interleaved
+    one by one left every batch round after a loop's, on cold caches: 2.95 ms instead of 1.9-2.4 ms)."""
     X0 = np.random.default_rng(2).standard_normal((batch, plant.n))
     y_ref = np.random.default_rng(3).standard_normal(plant.ny)
     runs = {
@@ -380,9 +382,9 @@ def batch_against_loop(pc, plant, law, batch: int, steps: int, rounds: int) -> d
                  lambda: [pc.simulate(plant, law, x0, steps, y_ref=y_ref) for x0 in X0]),
     }  # fmt: skip
     times: dict[str, list[float]] = {name: [] for name in runs}
-    for r in range(rounds):
+    for block in (0, 1):
         for name, (count, fn) in runs.items():
-            if r < count:
+            for _ in range((count + 1) // 2 if block == 0 else count // 2):
                 t0 = time.perf_counter()
                 fn()
                 times[name].append(time.perf_counter() - t0)

@@ -217,7 +217,8 @@ class QPSolver(ABC):
     _handles: tuple[str, ...] = ()
     #: What a copy did differently from the original (see the class docstring); ``""`` when nothing.
     restored: str = ""
-    #: Whether the next solve sends every vector again (an adapter with a workspace reads it).
+    #: Whether the next solve sends every vector again (an adapter with a workspace, DAQP's or OSQP's, reads it;
+    #: :meth:`accept_point` sets it).
     _resend: bool = False
 
     def _warm_point(self) -> Any:
@@ -317,16 +318,11 @@ class QPSolver(ABC):
             checker.take(None, l, u)
         elif not checker.take_equalities(*equalities):
             return None
-        self._vectors_taken_outside()
+        self._resend = True  # the checker holds vectors the library was not given: all sent at the next solve
         accepted = checker.quick_accept(z, y)
         if accepted is None:
             return None
         return solution_recorded_later(z, y, _point_record, (self.name, source, iterations, accepted, _clock() - t0))
-
-    def _vectors_taken_outside(self) -> None:
-        """The checker holds vectors the solver's library was not given (:meth:`accept_point`): an adapter
-        that keeps them in a workspace (DAQP, OSQP: its ``_resend``) sends them all at its next solve."""
-        self._resend = True
 
 
 def _point_record(name: str, source: str, iterations: int, accepted: tuple, elapsed: float) -> SolveRecord:
