@@ -17,10 +17,10 @@ import pickle
 
 import numpy as np
 import pytest
-from test_box_least_squares import _brute_force, _residuals
+from test_box_least_squares import CASES as BOX_CASES
+from test_box_least_squares import _brute_force, _plant, _residuals
 
-from perfect_control import OneStepQP, Plant
-from perfect_control.core.random_plants import random_plant
+from perfect_control import OneStepQP
 from perfect_control.errors import InvalidParameterError
 from perfect_control.qp import lexicographic
 from perfect_control.qp.lexicographic import PASSES, SOURCE, SecondStageOnActiveSet
@@ -38,19 +38,9 @@ TOL = {
 }
 
 
-def _plant(seed: int, n: int, nu: int, ny: int, rank: int | None = None) -> Plant:
-    return random_plant(np.random.default_rng(seed), n, nu, ny, delay=1 + seed % 3, rank_B=rank)
-
-
-#: Rank-deficient plants (rank CB < nu): the lexicographic pair, every shape.
-CASES = [
-    ("wide ny < nu, full row rank", _plant(1, 5, 4, 2)),
-    ("wide ny < nu, rank deficient", _plant(2, 5, 4, 3, rank=2)),
-    ("square, rank deficient", _plant(3, 6, 4, 4, rank=2)),
-    ("tall ny > nu, rank deficient", _plant(4, 6, 3, 5, rank=2)),
-    ("tall ny > nu, rank 1", _plant(5, 4, 3, 4, rank=1)),
-    ("wide, nu = 6, rank 3", _plant(7, 6, 6, 4, rank=3)),
-]
+#: Rank-deficient plants (rank CB < nu): the lexicographic pair, every shape; the first five are those of
+#: tests/test_box_least_squares.py (its square full-rank plant has no stage 2).
+CASES = [c for c in BOX_CASES if c[0] != "square, full rank"] + [("wide, nu = 6, rank 3", _plant(7, 6, 6, 4, rank=3))]
 
 
 def _box(plant, steps, share, seed):
